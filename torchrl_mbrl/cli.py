@@ -1,0 +1,41 @@
+"""The ``mbrl`` console script: ``mbrl train {pets,mbpo,pilco} [options]``.
+
+Each algorithm owns its options; this module only dispatches (it is the one module of
+``torchrl_mbrl`` that may import ``sb3_mbrl``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+__all__ = ["main"]
+
+# algorithm -> module exposing ``cli_main(argv: list[str]) -> int``
+_ALGORITHMS = {
+    "pets": "torchrl_mbrl.pets",
+    "mbpo": "sb3_mbrl.cli",
+    "pilco": "torchrl_mbrl.pilco.cli",
+}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``mbrl``; returns the process exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = argparse.ArgumentParser(
+        prog="mbrl", description="Model-based RL runs: PETS, MBPO, PILCO."
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    train = sub.add_parser("train", help="train an agent; `mbrl train ALGO --help` for options")
+    train.add_argument("algorithm", choices=sorted(_ALGORITHMS))
+    if len(argv) >= 2 and argv[0] == "train" and argv[1] in _ALGORITHMS:
+        module = importlib.import_module(_ALGORITHMS[argv[1]])
+        return int(module.cli_main(argv[2:]) or 0)
+    parser.parse_args(argv)  # prints usage / errors for anything else
+    return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,165 @@
+"""Task registry: known reward, termination and model-input preprocessing per env id.
+
+A :class:`Task` holds what an algorithm needs to know about an environment beyond its
+dynamics: the reward and ``terminated`` flag as batched torch functions of
+``(obs, action, next_obs)`` (PETS plans with them, MBPO ends its model branches with them,
+PILCO derives its cost from them), which observation dimensions are angles, and, for goal
+environments, where the goal slices sit in the flat observation that
+:func:`~torchrl_mbrl.envs.make_env` returns.
+
+Every registered reward/termination reproduces the environment's own on real transitions;
+``tests/test_tasks.py`` checks this for each id.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import torch
+
+__all__ = ["Task", "get_task", "list_tasks", "register_task"]
+
+RewardFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+@dataclasses.dataclass
+class Task:
+    """What an algorithm knows about an environment without learning it.
+
+    Observations are the ones :func:`~torchrl_mbrl.envs.make_env` returns (goal dicts
+    already flattened to ``[observation, achieved_goal, desired_goal]``), actions are in
+    the environment's own units (not rescaled to ``[-1, 1]``).
+
+    Args:
+        env_id (str): the gymnasium id this task describes.
+        obs_dim (int): size of the (flat) observation.
+        action_dim (int): size of the action.
+        reward_fn (Callable): ``(obs [..., obs_dim], action [..., action_dim],
+            next_obs [..., obs_dim]) -> reward [...]``.
+
+    Keyword Args:
+        termination_fn (Callable, optional): same signature, returns a bool tensor ``[...]``.
+            ``None`` means the task never terminates (only truncation by time limit).
+        angle_dims (tuple of int): observation indices that are raw angles; model inputs
+            replace each by its ``(sin, cos)`` pair (see :meth:`obs_preprocess`).
+        goal_slices (Mapping[str, slice], optional): for goal envs, the slices of
+            ``"observation"``, ``"achieved_goal"`` and ``"desired_goal"`` in the flat obs.
+        make_kwargs (Mapping): keyword arguments that :func:`make_env` passes to
+            ``gymnasium.make`` so that the observation carries what the reward needs
+            (e.g. ``exclude_current_positions_from_observation=False`` for HalfCheetah).
+        notes (str): what the task changes about the env's default observation, if anything.
+        max_episode_steps (int, optional): the env's time limit, for reference.
+    """
+
+    env_id: str
+    obs_dim: int
+    action_dim: int
+    reward_fn: RewardFn
+    termination_fn: RewardFn | None = None
+    angle_dims: tuple[int, ...] = ()
+    goal_slices: Mapping[str, slice] | None = None
+    make_kwargs: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    notes: str = ""
+    max_episode_steps: int | None = None
+
+    # --- batched functions -------------------------------------------------------------
+    def _check(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor) -> None:
+        if obs.shape[-1] != self.obs_dim or next_obs.shape[-1] != self.obs_dim:
+            raise ValueError(
+                f"{self.env_id}: expected observations with last dim {self.obs_dim}, got "
+                f"obs {tuple(obs.shape)} and next_obs {tuple(next_obs.shape)}. Use the "
+                "observations returned by torchrl_mbrl.envs.make_env (goal dicts flattened)."
+            )
+        if action.shape[-1] != self.action_dim:
+            raise ValueError(
+                f"{self.env_id}: expected actions with last dim {self.action_dim}, got "
+                f"{tuple(action.shape)}."
+            )
+
+    def reward(
+        self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor
+    ) -> torch.Tensor:
+        """Reward of the transitions, shape ``[...]`` (the leading dims of the inputs)."""
+        self._check(obs, action, next_obs)
+        return self.reward_fn(obs, action, next_obs)
+
+    def termination(
+        self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor
+    ) -> torch.Tensor:
+        """The env's ``terminated`` flag for the transitions, bool ``[...]``."""
+        self._check(obs, action, next_obs)
+        if self.termination_fn is None:
+            batch = torch.broadcast_shapes(obs.shape[:-1], action.shape[:-1], next_obs.shape[:-1])
+            return torch.zeros(batch, dtype=torch.bool, device=next_obs.device)
+        return self.termination_fn(obs, action, next_obs).to(torch.bool)
+
+    # --- model-input preprocessing -----------------------------------------------------
+    @property
+    def preprocessed_obs_dim(self) -> int:
+        """Size of :meth:`obs_preprocess` output: ``obs_dim + len(angle_dims)``."""
+        return self.obs_dim + len(self.angle_dims)
+
+    def obs_preprocess(self, obs: torch.Tensor) -> torch.Tensor:
+        """Model-input form of ``obs`` ``[..., obs_dim]`` -> ``[..., preprocessed_obs_dim]``.
+
+        Angle dimensions are replaced by ``sin`` and appended ``cos`` (non-angle dims keep
+        their order, then ``sin`` of each angle, then ``cos`` of each angle).
+        """
+        if not self.angle_dims:
+            return obs
+        keep = [i for i in range(obs.shape[-1]) if i not in self.angle_dims]
+        angles = obs[..., list(self.angle_dims)]
+        return torch.cat([obs[..., keep], torch.sin(angles), torch.cos(angles)], dim=-1)
+
+
+_REGISTRY: dict[str, Task] = {}
+
+
+def register_task(env_id: str, task: Task, *, overwrite: bool = False) -> Task:
+    """Register ``task`` for ``env_id`` so that :func:`get_task` (and PETS/MBPO/PILCO) find it.
+
+    Raises:
+        ValueError: if ``env_id`` is registered already and ``overwrite`` is False.
+    """
+    if env_id in _REGISTRY and not overwrite:
+        raise ValueError(f"a Task for {env_id!r} is registered already; pass overwrite=True.")
+    _REGISTRY[env_id] = task
+    return task
+
+
+def get_task(env_id: str) -> Task:
+    """The registered :class:`Task` of ``env_id``.
+
+    Raises:
+        KeyError: for an unknown id; the message lists the registered ids and how to add one.
+    """
+    _load_builtin_tasks()
+    try:
+        return _REGISTRY[env_id]
+    except KeyError:
+        known = ", ".join(sorted(_REGISTRY))
+        raise KeyError(
+            f"no Task registered for {env_id!r}. Registered ids: {known}. To use another env, "
+            "build a torchrl_mbrl.envs.Task(env_id, obs_dim, action_dim, reward_fn, "
+            "termination_fn=...) and call torchrl_mbrl.envs.register_task(env_id, task)."
+        ) from None
+
+
+def list_tasks() -> list[str]:
+    """The registered env ids, sorted."""
+    _load_builtin_tasks()
+    return sorted(_REGISTRY)
+
+
+_BUILTINS_LOADED = False
+
+
+def _load_builtin_tasks() -> None:
+    # The built-in tasks live in their own modules, registered on first use.
+    global _BUILTINS_LOADED
+    if _BUILTINS_LOADED:
+        return
+    _BUILTINS_LOADED = True
+    from torchrl_mbrl.envs import tasks_mujoco, tasks_robotics  # noqa: F401

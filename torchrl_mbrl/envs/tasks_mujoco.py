@@ -1,0 +1,1 @@
+"""Built-in Tasks for Gymnasium MuJoCo ids (and Pendulum-v1)."""

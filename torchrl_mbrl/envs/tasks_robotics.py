@@ -1,0 +1,1 @@
+"""Built-in Tasks for Gymnasium-Robotics ids and mbrl/CartPoleSwingUp-v0."""

@@ -1,0 +1,127 @@
+"""Gymnasium wrappers shared by PETS, MBPO and PILCO, and :func:`make_env`."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+__all__ = ["FlattenGoalObservation", "SeedOnFirstReset", "make_env"]
+
+GOAL_KEYS = ("observation", "achieved_goal", "desired_goal")
+
+
+class FlattenGoalObservation(gym.ObservationWrapper):
+    """Flatten a goal-env ``Dict`` observation to a Box ``[observation, achieved_goal, desired_goal]``.
+
+    The slices of the three parts are in :attr:`goal_slices` (and in the env's
+    :class:`~torchrl_mbrl.envs.Task`). :meth:`unflatten` inverts the map, so
+    ``env.unwrapped.compute_reward`` can still be called on the parts.
+
+    Args:
+        env (gym.Env): an env whose observation space is a ``Dict`` with the keys
+            ``"observation"``, ``"achieved_goal"`` and ``"desired_goal"``.
+    """
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        space = env.observation_space
+        if not isinstance(space, gym.spaces.Dict) or not all(k in space.spaces for k in GOAL_KEYS):
+            raise ValueError(
+                f"FlattenGoalObservation needs a Dict observation space with keys {GOAL_KEYS}, "
+                f"got {space}."
+            )
+        self.goal_slices: dict[str, slice] = {}
+        start = 0
+        lows, highs = [], []
+        for key in GOAL_KEYS:
+            sub = space.spaces[key]
+            size = int(np.prod(sub.shape))
+            self.goal_slices[key] = slice(start, start + size)
+            start += size
+            lows.append(np.broadcast_to(sub.low, sub.shape).reshape(-1))
+            highs.append(np.broadcast_to(sub.high, sub.shape).reshape(-1))
+        dtype = space.spaces["observation"].dtype
+        self.observation_space = gym.spaces.Box(
+            np.concatenate(lows).astype(dtype), np.concatenate(highs).astype(dtype), dtype=dtype
+        )
+
+    def observation(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        return np.concatenate(
+            [np.asarray(observation[k]).reshape(-1) for k in GOAL_KEYS]
+        ).astype(self.observation_space.dtype, copy=False)
+
+    def unflatten(self, flat: np.ndarray) -> dict[str, np.ndarray]:
+        """The ``Dict`` observation of a flat one ``[..., obs_dim]``."""
+        return {k: flat[..., s] for k, s in self.goal_slices.items()}
+
+
+class SeedOnFirstReset(gym.Wrapper):
+    """Seed the env's first ``reset()`` (and its action space) with ``seed``.
+
+    ``gymnasium`` seeds at ``reset(seed=...)``; torchrl and SB3 call ``reset()`` without
+    one, so this makes ``make_env(id, seed=s)`` reproducible under either.
+    """
+
+    def __init__(self, env: gym.Env, seed: int) -> None:
+        super().__init__(env)
+        self._pending_seed: int | None = int(seed)
+        self.env.action_space.seed(int(seed))
+        self.env.observation_space.seed(int(seed))
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        if seed is None and self._pending_seed is not None:
+            seed = self._pending_seed
+        self._pending_seed = None
+        return self.env.reset(seed=seed, options=options)
+
+
+_ROBOTICS_REGISTERED = False
+
+
+def _register_robotics() -> None:
+    global _ROBOTICS_REGISTERED
+    if not _ROBOTICS_REGISTERED:
+        import gymnasium_robotics
+
+        gym.register_envs(gymnasium_robotics)
+        _ROBOTICS_REGISTERED = True
+
+
+def make_env(env_id: str, seed: int | None = None, **kwargs: Any) -> gym.Env:
+    """``gymnasium.make(env_id)`` plus the shared wrappers.
+
+    - the registered :class:`~torchrl_mbrl.envs.Task`'s ``make_kwargs`` are passed to
+      ``gymnasium.make`` (so that the observation carries what the known reward needs);
+      ``kwargs`` override them;
+    - goal envs (``Dict`` observations) are flattened by :class:`FlattenGoalObservation`;
+    - with ``seed``, the first reset and the action space are seeded.
+
+    Args:
+        env_id (str): a gymnasium id (Gymnasium-Robotics ids are registered on demand).
+        seed (int, optional): seed of the first reset.
+        **kwargs: passed to ``gymnasium.make``.
+
+    Examples:
+        >>> from torchrl_mbrl.envs import make_env
+        >>> env = make_env("FetchReach-v4", seed=0)
+        >>> obs, info = env.reset()
+        >>> obs.shape
+        (16,)
+    """
+    from torchrl_mbrl.envs.tasks import _REGISTRY, _load_builtin_tasks
+
+    if env_id.startswith(("Fetch", "PointMaze", "AntMaze", "Hand", "Adroit", "FrankaKitchen")):
+        _register_robotics()
+    _load_builtin_tasks()
+    task = _REGISTRY.get(env_id)
+    make_kwargs = dict(task.make_kwargs) if task is not None else {}
+    make_kwargs.update(kwargs)
+    env = gym.make(env_id, **make_kwargs)
+    space = env.observation_space
+    if isinstance(space, gym.spaces.Dict) and all(k in space.spaces for k in GOAL_KEYS):
+        env = FlattenGoalObservation(env)
+    if seed is not None:
+        env = SeedOnFirstReset(env, seed)
+    return env

@@ -1,4 +1,4 @@
-"""Run directories shared by PETS, PILCO and MBPO runs: CSV/JSON rows, learning-curve PNG, progress bar."""
+"""Run directories shared by PETS, PILCO and MBPO: CSV/JSON rows, learning-curve PNG, progress."""
 
 from __future__ import annotations
 

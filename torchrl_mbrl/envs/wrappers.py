@@ -13,7 +13,7 @@ GOAL_KEYS = ("observation", "achieved_goal", "desired_goal")
 
 
 class FlattenGoalObservation(gym.ObservationWrapper):
-    """Flatten a goal-env ``Dict`` observation to a Box ``[observation, achieved_goal, desired_goal]``.
+    """Flatten a goal-env ``Dict`` observation to a Box ``[observation, achieved, desired]``.
 
     The slices of the three parts are in :attr:`goal_slices` (and in the env's
     :class:`~torchrl_mbrl.envs.Task`). :meth:`unflatten` inverts the map, so

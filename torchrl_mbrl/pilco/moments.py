@@ -47,11 +47,7 @@ def se_kernel(x1: Tensor, x2: Tensor, lengthscales: Tensor, signal_var: Tensor) 
     """
     a = x1 / lengthscales[:, None, :]
     b = x2 / lengthscales[:, None, :]
-    sq = (
-        (a * a).sum(-1)[:, :, None]
-        + (b * b).sum(-1)[:, None, :]
-        - 2.0 * a @ b.transpose(-1, -2)
-    )
+    sq = (a * a).sum(-1)[:, :, None] + (b * b).sum(-1)[:, None, :] - 2.0 * a @ b.transpose(-1, -2)
     # The expanded square can dip below zero by roundoff for coincident points.
     return signal_var[:, None, None] * torch.exp(-0.5 * sq.clamp_min(0.0))
 
@@ -70,7 +66,7 @@ def se_moment_match(
     cov: Tensor,
     iK: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Exact mean, covariance and input-output covariance of SE-kernel GP means under ``N(mean, cov)``.
+    """Exact moments of SE-kernel GP means under a Gaussian input ``N(mean, cov)``.
 
     ``f_a(x) = sum_i beta[a, i] k_a(x, inputs[a, i])`` with the SE kernel of :func:`se_kernel`.
     ``cov`` may be singular (e.g. a state-action covariance whose action block is a linear
@@ -138,7 +134,8 @@ def se_moment_match(
     # lb[a, i] = beta[a, i] E[k_a(x, X_i)]
     lb = torch.exp(-0.5 * (inp * t).sum(-1)) * beta * c[:, None]  # [E, n]
     M = lb.sum(-1)
-    # (S + Lambda)^-1 nu_i = L^-1 B^-1 L^-1 nu_i = iell * t_i, so Cov[x, f_a] = S sum_i lb_i iell t_i.
+    # (S + Lambda)^-1 nu_i = L^-1 B^-1 L^-1 nu_i = iell * t_i,
+    # so Cov[x, f_a] = S sum_i lb_i iell t_i.
     V = (t * lb[:, :, None]).sum(1) * iell  # [E, D]
     C = cov @ V.transpose(0, 1)  # [D, E]
 

@@ -1,0 +1,418 @@
+"""A learned next-state (and optionally reward) model over a :class:`GaussianEnsemble`.
+
+:class:`DynamicsModel` adds what the raw ensemble lacks for control: the task's observation
+preprocessing (angles -> sin/cos) on inputs, input/target normalisation whose statistics are
+buffers refit at every :meth:`~DynamicsModel.fit`, delta targets (``next_obs - obs``), an
+optional learned reward output (MBPO needs it; PETS scores with the task's known reward), and
+next-state sampling for particles under the propagation schemes of the reference text:
+``"ts1"``, ``"tsinf"`` and ``"expectation"``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
+
+import torch
+from tensordict.nn import TensorDictModule
+from torch import Tensor, nn
+
+from torchrl_mbrl.models.ensemble import GaussianEnsemble
+from torchrl_mbrl.models.training import EnsembleTrainer, FitReport, check_finite
+
+if TYPE_CHECKING:
+    from torchrl_mbrl.envs.tasks import Task
+
+__all__ = ["PROPAGATIONS", "DynamicsModel", "DynamicsPrediction"]
+
+PROPAGATIONS = ("ts1", "tsinf", "expectation")
+
+
+@dataclasses.dataclass
+class DynamicsPrediction:
+    """Predictive moments of the next observation (and reward) over the elite members.
+
+    All variances are in the environment's units. ``aleatoric_var`` is the mean of the member
+    variances, ``epistemic_var`` the variance of the member means; they stay separate.
+
+    Attributes:
+        next_obs_mean (Tensor): `[B, o]`.
+        aleatoric_var (Tensor): `[B, o]`.
+        epistemic_var (Tensor): `[B, o]`.
+        total_var (Tensor): `[B, o]`.
+        member_next_obs_mean (Tensor): `[E_elite, B, o]`.
+        reward_mean (Tensor, optional): `[B]` (``learn_reward=True`` only).
+        reward_aleatoric_var (Tensor, optional): `[B]`.
+        reward_epistemic_var (Tensor, optional): `[B]`.
+    """
+
+    next_obs_mean: Tensor
+    aleatoric_var: Tensor
+    epistemic_var: Tensor
+    total_var: Tensor
+    member_next_obs_mean: Tensor
+    reward_mean: Tensor | None = None
+    reward_aleatoric_var: Tensor | None = None
+    reward_epistemic_var: Tensor | None = None
+
+
+class _DynamicsStep(nn.Module):
+    """``(observation, action[, member]) -> (next_observation[, reward], member)``."""
+
+    def __init__(self, model: DynamicsModel, propagation: str, generator: torch.Generator | None):
+        super().__init__()
+        self.model = model
+        self.propagation = propagation
+        self.generator = generator
+
+    def forward(
+        self, observation: Tensor, action: Tensor, member: Tensor | None = None
+    ) -> tuple[Tensor, ...]:
+        next_obs, reward, member = self.model.sample(
+            observation, action, member, propagation=self.propagation, generator=self.generator
+        )
+        if reward is None:
+            return next_obs, member
+        return next_obs, reward.unsqueeze(-1), member
+
+
+class DynamicsModel(nn.Module):
+    """Probabilistic ensemble model of ``p(next_obs, [reward] | obs, action)``.
+
+    Inputs are ``[task.obs_preprocess(obs), action]``, standardised with the statistics of the
+    last :meth:`fit`; targets are ``[next_obs - obs, (reward)]``, standardised likewise. The
+    ensemble predicts a diagonal Gaussian per member over the standardised targets.
+
+    Args:
+        obs_dim (int): observation size ``o``.
+        action_dim (int): action size ``a`` (actions in the env's own units).
+
+    Keyword Args:
+        num_members (int): ensemble size (default 7).
+        num_elites (int): members used for prediction and sampling (default 5).
+        hidden_sizes (Sequence[int]): hidden widths (default ``(200,) * 4``).
+        learn_reward (bool): also model the reward as an extra output (default False).
+        task (Task, optional): supplies ``obs_preprocess`` (angles -> sin/cos); must match
+            ``obs_dim``/``action_dim``.
+        device: where parameters, buffers and sampling happen (CPU default).
+        seed (int, optional): seeds the weights, the trainer and the sampling generator.
+        trainer_kwargs (dict, optional): forwarded to :class:`EnsembleTrainer`.
+        ensemble_kwargs (dict, optional): forwarded to :class:`GaussianEnsemble`.
+
+    Examples:
+        >>> model = DynamicsModel(3, 1, num_members=3, num_elites=2, hidden_sizes=(32,), seed=0,
+        ...                       trainer_kwargs={"max_epochs": 2, "min_steps": 0})
+        >>> obs, act = torch.randn(100, 3), torch.randn(100, 1)
+        >>> report = model.fit(obs, act, obs + 0.1 * act)
+        >>> member = model.sample_members((4, 20))
+        >>> next_obs, reward, member = model.sample(obs[:80].reshape(4, 20, 3),
+        ...                                         act[:80].reshape(4, 20, 1), member)
+        >>> next_obs.shape, reward, member.shape
+        (torch.Size([4, 20, 3]), None, torch.Size([4, 20]))
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        *,
+        num_members: int = 7,
+        num_elites: int = 5,
+        hidden_sizes: Sequence[int] = (200, 200, 200, 200),
+        learn_reward: bool = False,
+        task: Task | None = None,
+        device: torch.device | str | None = None,
+        seed: int | None = None,
+        trainer_kwargs: dict[str, Any] | None = None,
+        ensemble_kwargs: dict[str, Any] | None = None,
+    ) -> None:
+        super().__init__()
+        if task is not None and (task.obs_dim != obs_dim or task.action_dim != action_dim):
+            raise ValueError(
+                f"task {task.env_id} has obs_dim={task.obs_dim}, action_dim={task.action_dim} "
+                f"but the model was given obs_dim={obs_dim}, action_dim={action_dim}."
+            )
+        self.obs_dim = int(obs_dim)
+        self.action_dim = int(action_dim)
+        self.learn_reward = bool(learn_reward)
+        self.task = task
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        if seed is None:
+            seed = int(torch.randint(2**31, ()).item())
+        self.seed = int(seed)
+        pre_dim = task.preprocessed_obs_dim if task is not None else self.obs_dim
+        self.in_features = pre_dim + self.action_dim
+        self.out_features = self.obs_dim + int(self.learn_reward)
+        kwargs = dict(ensemble_kwargs or {})
+        self.ensemble = GaussianEnsemble(
+            self.in_features,
+            self.out_features,
+            num_members,
+            hidden_sizes,
+            num_elites=num_elites,
+            device=self.device,
+            seed=self.seed,
+            **kwargs,
+        )
+        self.num_members = self.ensemble.num_members
+        self.trainer = EnsembleTrainer(
+            self.ensemble, seed=self.seed + 1, **dict(trainer_kwargs or {})
+        )
+        self.generator = torch.Generator(device=self.device)
+        self.generator.manual_seed(self.seed + 2)
+        f = {"device": self.device}
+        self.register_buffer("input_mean", torch.zeros(self.in_features, **f))
+        self.register_buffer("input_std", torch.ones(self.in_features, **f))
+        self.register_buffer("target_mean", torch.zeros(self.out_features, **f))
+        self.register_buffer("target_std", torch.ones(self.out_features, **f))
+        self.last_report: FitReport | None = None
+
+    # ------------------------------------------------------------------------------------
+    @property
+    def elite_indices(self) -> Tensor:
+        """Long `[num_elites]` elite member ids (all members before the first fit)."""
+        return self.ensemble.elite_indices
+
+    def _check_pair(self, obs: Tensor, action: Tensor) -> None:
+        if obs.shape[-1] != self.obs_dim or action.shape[-1] != self.action_dim:
+            raise ValueError(
+                f"DynamicsModel expects obs [..., {self.obs_dim}] and action "
+                f"[..., {self.action_dim}], got {tuple(obs.shape)} and {tuple(action.shape)}."
+            )
+        if obs.shape[:-1] != action.shape[:-1]:
+            raise ValueError(
+                f"obs and action need the same leading dims, got {tuple(obs.shape)} and "
+                f"{tuple(action.shape)}; expand the action to the particles first."
+            )
+
+    def _raw_inputs(self, obs: Tensor, action: Tensor) -> Tensor:
+        pre = self.task.obs_preprocess(obs) if self.task is not None else obs
+        return torch.cat([pre, action.to(pre.dtype)], dim=-1)
+
+    def _norm_inputs(self, obs: Tensor, action: Tensor) -> Tensor:
+        return (self._raw_inputs(obs, action) - self.input_mean) / self.input_std
+
+    # ------------------------------------------------------------------------------------
+    def fit(
+        self,
+        obs: Tensor,
+        action: Tensor,
+        next_obs: Tensor,
+        reward: Tensor | None = None,
+        **fit_kwargs: Any,
+    ) -> FitReport:
+        """Refit the normalisation statistics and train the ensemble on the transitions.
+
+        Args:
+            obs (Tensor): `[N, o]`.
+            action (Tensor): `[N, a]`.
+            next_obs (Tensor): `[N, o]`.
+            reward (Tensor, optional): `[N]` (required when ``learn_reward=True``).
+            **fit_kwargs: forwarded to :meth:`EnsembleTrainer.fit` (``max_epochs``,
+                ``progress``, ...).
+
+        Returns:
+            FitReport; its NLL/MSE are in standardised target units. Also stored as
+            :attr:`last_report`.
+        """
+        obs, action, next_obs = (torch.as_tensor(t) for t in (obs, action, next_obs))
+        if obs.dim() != 2 or action.dim() != 2 or next_obs.shape != obs.shape:
+            raise ValueError(
+                f"fit expects obs [N, {self.obs_dim}], action [N, {self.action_dim}], next_obs "
+                f"[N, {self.obs_dim}]; got {tuple(obs.shape)}, {tuple(action.shape)}, "
+                f"{tuple(next_obs.shape)}."
+            )
+        self._check_pair(obs, action)
+        for name, t in (("obs", obs), ("action", action), ("next_obs", next_obs)):
+            check_finite(name, t)
+        if self.learn_reward:
+            if reward is None:
+                raise ValueError("learn_reward=True: pass reward [N] to fit.")
+            reward = torch.as_tensor(reward).reshape(-1)
+            if reward.shape[0] != obs.shape[0]:
+                raise ValueError(f"reward must be [N={obs.shape[0]}], got {tuple(reward.shape)}.")
+            check_finite("reward", reward)
+        dev, dtype = self.input_mean.device, self.input_mean.dtype
+        obs, action, next_obs = (t.to(dev, dtype) for t in (obs, action, next_obs))
+        inputs = self._raw_inputs(obs, action)
+        targets = next_obs - obs
+        if self.learn_reward:
+            targets = torch.cat([targets, reward.to(dev, dtype).unsqueeze(-1)], dim=-1)
+        with torch.no_grad():
+            for buf_mean, buf_std, data in (
+                (self.input_mean, self.input_std, inputs),
+                (self.target_mean, self.target_std, targets),
+            ):
+                std = data.std(0) if data.shape[0] > 1 else torch.ones_like(data[0])
+                # A constant column carries no information; scale 1 keeps it finite off-data.
+                std = torch.where(std < 1e-6, torch.ones_like(std), std)
+                buf_mean.copy_(data.mean(0))
+                buf_std.copy_(std)
+        report = self.trainer.fit(
+            (inputs - self.input_mean) / self.input_std,
+            (targets - self.target_mean) / self.target_std,
+            **fit_kwargs,
+        )
+        self.last_report = report
+        return report
+
+    # ------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def predict(self, obs: Tensor, action: Tensor) -> DynamicsPrediction:
+        """Next-observation (and reward) mixture moments for `[B, o]`, `[B, a]` inputs."""
+        self._check_pair(obs, action)
+        if obs.dim() != 2:
+            raise ValueError(f"predict expects obs [B, {self.obs_dim}], got {tuple(obs.shape)}.")
+        pred = self.ensemble.predict(self._norm_inputs(obs, action))
+        std, mu = self.target_std, self.target_mean
+        var_scale = std.pow(2)
+        mean = pred.mean * std + mu
+        member_mean = pred.member_mean * std + mu
+        ale = pred.aleatoric_var * var_scale
+        epi = pred.epistemic_var * var_scale
+        o = self.obs_dim
+        out = DynamicsPrediction(
+            next_obs_mean=obs + mean[..., :o],
+            aleatoric_var=ale[..., :o],
+            epistemic_var=epi[..., :o],
+            total_var=(ale + epi)[..., :o],
+            member_next_obs_mean=obs + member_mean[..., :o],
+        )
+        if self.learn_reward:
+            out.reward_mean = mean[..., o]
+            out.reward_aleatoric_var = ale[..., o]
+            out.reward_epistemic_var = epi[..., o]
+        return out
+
+    def sample_members(
+        self, batch_shape: Sequence[int] | torch.Size, generator: torch.Generator | None = None
+    ) -> Tensor:
+        """Elite member ids drawn uniformly per row, long `[*batch_shape]`."""
+        elites = self.elite_indices
+        g = self.generator if generator is None else generator
+        pick = torch.randint(
+            elites.numel(), tuple(batch_shape), generator=g, device=elites.device
+        )
+        return elites[pick]
+
+    def _grouped_forward(self, x: Tensor, member: Tensor) -> tuple[Tensor, Tensor]:
+        # Sort rows by member and pad them into [S, n_max, in] for the S members present, so
+        # the cost is one batched call over ~N rows rather than E x N.
+        num = self.num_members
+        counts = torch.bincount(member, minlength=num)
+        present = torch.nonzero(counts).flatten()
+        n_max = int(counts.max())
+        slot_of = torch.full((num,), -1, dtype=torch.long, device=x.device)
+        slot_of[present] = torch.arange(present.numel(), device=x.device)
+        order = torch.argsort(member, stable=True)
+        m_sorted = member[order]
+        starts = torch.cumsum(counts, 0) - counts
+        pos = torch.arange(member.numel(), device=x.device) - starts[m_sorted]
+        slot = slot_of[m_sorted]
+        padded = x.new_zeros(present.numel(), n_max, x.shape[-1])
+        padded[slot, pos] = x[order]
+        members = None if present.numel() == num else present
+        mean_p, log_var_p = self.ensemble(padded, members)
+        mean = torch.empty(member.numel(), self.out_features, device=x.device, dtype=x.dtype)
+        log_var = torch.empty_like(mean)
+        mean[order] = mean_p[slot, pos]
+        log_var[order] = log_var_p[slot, pos]
+        return mean, log_var
+
+    @torch.no_grad()
+    def sample(
+        self,
+        obs: Tensor,
+        action: Tensor,
+        member: Tensor | None = None,
+        *,
+        propagation: str = "tsinf",
+        generator: torch.Generator | None = None,
+        deterministic: bool = False,
+    ) -> tuple[Tensor, Tensor | None, Tensor]:
+        """Sample next observations for particles.
+
+        Args:
+            obs (Tensor): `[..., o]`.
+            action (Tensor): `[..., a]`, same leading dims.
+            member (Tensor, optional): long `[...]`, the member of each row (``"tsinf"``); drawn
+                from the elites when ``None``.
+            propagation (str): ``"tsinf"`` keeps ``member``; ``"ts1"`` draws a fresh elite
+                member per row (``member`` ignored); ``"expectation"`` returns the mean of the
+                elite mixture (the moment-matched mixture mean: mean of member means, no
+                sampling noise; ``member`` is passed through).
+            generator (torch.Generator, optional): noise and member draws (default: the model's
+                own seeded generator, on the model's device).
+            deterministic (bool): use the member mean instead of sampling aleatoric noise.
+
+        Returns:
+            ``(next_obs [..., o], reward [...] or None, member [...])``.
+
+        Note:
+            ``"tsinf"``/``"ts1"`` evaluate each row with its own member only: rows are grouped
+            by member into one `[E, n, in]` call, so the cost is ~one ensemble pass over the
+            ``N`` rows. ``"expectation"`` needs every elite on every row (``E_elite x N``).
+        """
+        if propagation not in PROPAGATIONS:
+            raise ValueError(f"propagation must be one of {PROPAGATIONS}, got {propagation!r}.")
+        self._check_pair(obs, action)
+        batch = obs.shape[:-1]
+        g = self.generator if generator is None else generator
+        flat_obs = obs.reshape(-1, self.obs_dim)
+        x = self._norm_inputs(flat_obs, action.reshape(-1, self.action_dim))
+        if propagation == "ts1" or member is None:
+            member = self.sample_members(batch, g)
+        elif member.shape != batch:
+            raise ValueError(
+                f"member must have the leading shape of obs {tuple(batch)}, got "
+                f"{tuple(member.shape)}."
+            )
+        if propagation == "expectation":
+            mean, _ = self.ensemble(x, self.elite_indices)
+            out = mean.mean(0)
+        else:
+            mean, log_var = self._grouped_forward(x, member.reshape(-1).to(x.device))
+            if deterministic or self.ensemble.deterministic:
+                out = mean
+            else:
+                noise = torch.randn(mean.shape, generator=g, device=mean.device, dtype=mean.dtype)
+                out = mean + torch.exp(0.5 * log_var) * noise
+        out = out * self.target_std + self.target_mean
+        next_obs = (flat_obs + out[:, : self.obs_dim]).reshape(obs.shape)
+        reward = out[:, self.obs_dim].reshape(batch) if self.learn_reward else None
+        return next_obs, reward, member
+
+    def as_tensordict_module(
+        self,
+        propagation: str = "tsinf",
+        *,
+        generator: torch.Generator | None = None,
+        out_keys: Sequence[Any] | None = None,
+    ) -> TensorDictModule:
+        """This model as a :class:`~tensordict.nn.TensorDictModule`.
+
+        In-keys ``"observation"``, ``"action"`` (and ``"member"`` for ``"tsinf"``); out-keys
+        default to ``("next", "observation")``, ``("next", "reward")`` (``[..., 1]``, only with
+        ``learn_reward``) and ``("next", "member")``.
+
+        Examples:
+            >>> from tensordict import TensorDict
+            >>> model = DynamicsModel(3, 1, num_members=2, num_elites=2, hidden_sizes=(8,))
+            >>> module = model.as_tensordict_module("ts1")
+            >>> td = module(TensorDict({"observation": torch.zeros(5, 3),
+            ...                         "action": torch.zeros(5, 1)}, batch_size=[5]))
+            >>> td["next", "observation"].shape
+            torch.Size([5, 3])
+        """
+        if propagation not in PROPAGATIONS:
+            raise ValueError(f"propagation must be one of {PROPAGATIONS}, got {propagation!r}.")
+        in_keys = ["observation", "action"] + (["member"] if propagation == "tsinf" else [])
+        if out_keys is None:
+            out_keys = [("next", "observation")]
+            if self.learn_reward:
+                out_keys.append(("next", "reward"))
+            out_keys.append(("next", "member"))
+        return TensorDictModule(
+            _DynamicsStep(self, propagation, generator), in_keys=in_keys, out_keys=list(out_keys)
+        )

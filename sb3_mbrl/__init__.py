@@ -1,3 +1,6 @@
 """sb3_mbrl: MBPO as a drop-in stable-baselines3 SAC."""
 
-__all__: list[str] = []
+from sb3_mbrl.buffers import MixedReplayBuffer
+from sb3_mbrl.mbpo import MBPO
+
+__all__ = ["MBPO", "MixedReplayBuffer"]

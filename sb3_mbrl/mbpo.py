@@ -1,0 +1,539 @@
+"""MBPO: Model-Based Policy Optimization as a drop-in stable-baselines3 ``SAC``."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import numbers
+from collections.abc import Callable, Mapping
+from typing import Any, TypeVar
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import SAC
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.type_aliases import GymEnv, Schedule
+from stable_baselines3.common.vec_env import VecEnv, VecNormalize
+from stable_baselines3.sac.policies import SACPolicy
+
+from sb3_mbrl.buffers import MixedReplayBuffer
+
+__all__ = ["MBPO"]
+
+SelfMBPO = TypeVar("SelfMBPO", bound="MBPO")
+
+TerminationFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
+
+_FLATTEN_FIX = (
+    "MBPO's model and MlpPolicy need a flat Box observation. Build goal envs with "
+    "torchrl_mbrl.envs.make_env(env_id) (or wrap them in "
+    "torchrl_mbrl.envs.FlattenGoalObservation), which flattens "
+    "[observation, achieved_goal, desired_goal]."
+)
+
+
+class MBPO(SAC):
+    """
+    Model-Based Policy Optimization (MBPO) on top of SB3's Soft Actor-Critic.
+
+    Paper: https://arxiv.org/abs/1906.08253 (Janner et al., 2019, "When to Trust Your Model").
+
+    ``MBPO("MlpPolicy", env, ...)`` is used exactly like ``SAC("MlpPolicy", env, ...)``. On top
+    of SAC, every ``model_train_freq`` env steps it
+
+    1. fits a probabilistic dynamics-and-reward ensemble
+       (:class:`torchrl_mbrl.models.DynamicsModel`, ``learn_reward=True``, delta targets) on all
+       real transitions, with a holdout split and early stopping; the fitted model is
+       :attr:`dynamics_model`;
+    2. starts ``rollout_batch_size`` branches from real states sampled from the replay buffer
+       and rolls the current (stochastic) policy through the model for ``k`` steps, drawing an
+       elite member per transition (TS1, as the paper's model sampling); a branch stops early
+       when the task's termination function says so. ``k`` follows a global schedule by epoch
+       (``rollout_schedule``), not a per-state horizon;
+    3. stores the branch transitions in the model pool of a :class:`MixedReplayBuffer`; SAC's
+       minibatches then take ``real_ratio`` of their rows from real data and the rest from
+       the pool.
+
+    Termination of model transitions comes from a task function (never a learned head):
+    by default the registered :class:`torchrl_mbrl.envs.Task` of the env's id. Model rows are
+    stored with that termination as ``done`` and ``timeout = 0``, so branches cut by the
+    rollout length still bootstrap.
+
+    Actions: the replay buffer and the SAC networks work in the [-1, 1] scale; the dynamics
+    model and the task work in the env's own units. Real actions are unscaled before model
+    fitting, and branch actions are unscaled for the model/termination and stored scaled.
+
+    :param policy: The policy model to use (``"MlpPolicy"`` or a ``SACPolicy`` subclass)
+    :param env: The environment to learn from (a gym env, a VecEnv, or an id; ids are built
+        with :func:`torchrl_mbrl.envs.make_env`, which applies the task's make kwargs and
+        flattens goal dicts). Its action space must be a ``Box`` and its observation a flat ``Box``
+    :param rollout_schedule: ``(min_epoch, max_epoch, min_length, max_length)``: the branch
+        length rises linearly from ``min_length`` at ``min_epoch`` to ``max_length`` at
+        ``max_epoch``, with ``epoch = num_timesteps // epoch_length`` (default
+        ``(20, 150, 1, 15)``, the paper's Hopper schedule; a plain ``int`` fixes the length)
+    :param epoch_length: Env steps per MBPO epoch (default 1000)
+    :param model_train_freq: Fit the model and generate new branches every this many env steps
+        (default 250)
+    :param rollout_batch_size: Number of branches started per model rollout (default 100_000)
+    :param real_ratio: Fraction of every SAC minibatch drawn from real data (default 0.05)
+    :param model_retain_epochs: The model pool holds the branches of this many epochs
+        (default 1)
+    :param num_members: Ensemble size (default 7)
+    :param num_elites: Elite members used for branch rollouts (default 5)
+    :param ensemble_kwargs: Extra keyword arguments for the ``DynamicsModel`` (e.g.
+        ``hidden_sizes``, ``trainer_kwargs`` such as ``max_epochs``/``patience``, and
+        ``ensemble_kwargs`` for the ``GaussianEnsemble``)
+    :param termination_fn: ``(obs, action, next_obs) -> bool [...]`` in env units, batched
+        torch; or a ``Task``. Default: the registered task of the env's id
+    :param model_fit_kwargs: Extra keyword arguments for ``DynamicsModel.fit`` at each refit
+    :param rollout_disagreement_threshold: EXTENSION, NOT ORIGINAL MBPO (default ``None``:
+        off). When set, a branch also stops at a step whose ensemble disagreement, the mean
+        over output dims of ``epistemic_var / aleatoric_var`` of the next-state prediction,
+        exceeds this value; the transition is not stored. The schedule's length stays the cap
+    :param dynamics_model_class: Class of the dynamics model (default
+        :class:`torchrl_mbrl.models.DynamicsModel`; same constructor/``fit``/``sample`` contract)
+    :param learning_rate: SAC learning rate (default 3e-4)
+    :param buffer_size: Real replay buffer size (default 1_000_000)
+    :param learning_starts: Random-action steps before SAC updates and the first model fit
+        (default 100)
+    :param batch_size: SAC minibatch size (default 256)
+    :param tau: Polyak coefficient (default 0.005)
+    :param gamma: Discount factor (default 0.99)
+    :param train_freq: Update every ``train_freq`` env steps (default 1)
+    :param gradient_steps: SAC updates per ``train_freq`` (default 20, MBPO's update-to-data
+        ratio; SB3's SAC default is 1)
+    :param replay_buffer_class: Must be :class:`MixedReplayBuffer` or a subclass (default)
+    :param replay_buffer_kwargs: Extra keyword arguments for the replay buffer
+    :param sac_kwargs: Any other ``SAC`` argument (``ent_coef``, ``policy_kwargs``,
+        ``tensorboard_log``, ``verbose``, ``seed``, ``device``, ...)
+    """
+
+    replay_buffer: MixedReplayBuffer
+
+    def __init__(
+        self,
+        policy: str | type[SACPolicy],
+        env: GymEnv | str | None,
+        *,
+        rollout_schedule: tuple[int, int, int, int] | int = (20, 150, 1, 15),
+        epoch_length: int = 1000,
+        model_train_freq: int = 250,
+        rollout_batch_size: int = 100_000,
+        real_ratio: float = 0.05,
+        model_retain_epochs: int = 1,
+        num_members: int = 7,
+        num_elites: int = 5,
+        ensemble_kwargs: dict[str, Any] | None = None,
+        termination_fn: TerminationFn | Any | None = None,
+        model_fit_kwargs: dict[str, Any] | None = None,
+        rollout_disagreement_threshold: float | None = None,
+        dynamics_model_class: type | None = None,
+        learning_rate: float | Schedule = 3e-4,
+        buffer_size: int = 1_000_000,
+        learning_starts: int = 100,
+        batch_size: int = 256,
+        tau: float = 0.005,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 1,
+        gradient_steps: int = 20,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        optimize_memory_usage: bool = False,
+        _init_setup_model: bool = True,
+        **sac_kwargs: Any,
+    ) -> None:
+        if isinstance(env, str):
+            from torchrl_mbrl.envs import make_env
+
+            env = make_env(env)
+        if env is not None:
+            _check_spaces(env)
+        if optimize_memory_usage:
+            raise ValueError("MBPO needs optimize_memory_usage=False (timeouts must be handled).")
+        self.rollout_schedule = _check_schedule(rollout_schedule)
+        for name, value in (
+            ("epoch_length", epoch_length),
+            ("model_train_freq", model_train_freq),
+            ("rollout_batch_size", rollout_batch_size),
+            ("model_retain_epochs", model_retain_epochs),
+        ):
+            if int(value) < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value}.")
+        if not 1 <= num_elites <= num_members:
+            raise ValueError(
+                f"need 1 <= num_elites <= num_members, got {num_elites} and {num_members}."
+            )
+        self.epoch_length = int(epoch_length)
+        self.model_train_freq = int(model_train_freq)
+        self.rollout_batch_size = int(rollout_batch_size)
+        self.real_ratio = float(real_ratio)
+        self.model_retain_epochs = int(model_retain_epochs)
+        self.num_members = int(num_members)
+        self.num_elites = int(num_elites)
+        self.ensemble_kwargs = dict(ensemble_kwargs or {})
+        self.termination_fn = termination_fn
+        self.model_fit_kwargs = dict(model_fit_kwargs or {})
+        self.rollout_disagreement_threshold = rollout_disagreement_threshold
+        self.dynamics_model_class = dynamics_model_class
+        self._env_id: str | None = None
+        self._last_model_train_step: int | None = None
+        self._num_model_fits = 0
+
+        rb_kwargs = dict(replay_buffer_kwargs or {})
+        rb_kwargs.setdefault("real_ratio", self.real_ratio)
+        super().__init__(
+            policy,
+            env,  # type: ignore[arg-type]
+            learning_rate=learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            replay_buffer_class=replay_buffer_class or MixedReplayBuffer,
+            replay_buffer_kwargs=rb_kwargs,
+            optimize_memory_usage=False,
+            _init_setup_model=False,
+            **sac_kwargs,
+        )
+        if self.env is not None:
+            self._env_id = _env_id(self.env)
+        if _init_setup_model:
+            self._setup_model()
+
+    # --- setup -----------------------------------------------------------------------------
+    def _setup_model(self) -> None:
+        if self.replay_buffer_class is None or not issubclass(
+            self.replay_buffer_class, MixedReplayBuffer
+        ):
+            got = getattr(self.replay_buffer_class, "__name__", self.replay_buffer_class)
+            raise ValueError(
+                f"MBPO needs replay_buffer_class=MixedReplayBuffer (or a subclass), got {got}. "
+                "If you are loading a zip saved by plain SAC: it has no dynamics model, so "
+                "MBPO.load cannot restore it; warm-start instead with "
+                "MBPO('MlpPolicy', env, ...).set_parameters(path, exact_match=False)."
+            )
+        if not isinstance(self.observation_space, spaces.Box) or len(
+            self.observation_space.shape
+        ) != 1:
+            raise ValueError(f"{_FLATTEN_FIX} Got observation space {self.observation_space}.")
+        super()._setup_model()
+        self.obs_dim = int(self.observation_space.shape[0])
+        self.action_dim = int(np.prod(self.action_space.shape))
+        self._action_low = th.as_tensor(self.action_space.low, dtype=th.float32, device=self.device)
+        self._action_high = th.as_tensor(
+            self.action_space.high, dtype=th.float32, device=self.device
+        )
+        self._task, self._termination = self._resolve_termination()
+        self.dynamics_model = self._make_dynamics_model()
+        seed = 0 if self.seed is None else int(self.seed)
+        self._rollout_generator = th.Generator(device=self.device)
+        self._rollout_generator.manual_seed(seed + 1)
+        self.replay_buffer.resize_model_pool(self._model_pool_capacity(self.rollout_length))
+
+    def _resolve_termination(self) -> tuple[Any, TerminationFn]:
+        fn = self.termination_fn
+        task = None
+        if self._env_id is not None:
+            from torchrl_mbrl.envs import get_task
+
+            try:
+                task = get_task(self._env_id)
+            except KeyError:
+                task = None
+        if task is not None and task.obs_dim != self.obs_dim:
+            raise ValueError(
+                f"the registered Task of {self._env_id} expects {task.obs_dim} observation dims, "
+                f"the env has {self.obs_dim}. Build the env with "
+                f"torchrl_mbrl.envs.make_env({self._env_id!r}) (it applies the task's make "
+                "kwargs), or pass termination_fn=... for this observation."
+            )
+        if fn is None:
+            if task is None:
+                raise ValueError(
+                    f"MBPO found no termination function for env id {self._env_id!r}: pass "
+                    "termination_fn=(obs, action, next_obs) -> bool tensor (env units, batched "
+                    "torch), e.g. lambda o, a, n: torch.zeros(n.shape[:-1], dtype=torch.bool) "
+                    "for a task that never terminates, or register a torchrl_mbrl.envs.Task "
+                    "for the id."
+                )
+            return task, task.termination
+        if hasattr(fn, "termination") and hasattr(fn, "obs_dim"):  # a Task
+            return fn, fn.termination
+        if not callable(fn):
+            raise TypeError(f"termination_fn must be callable or a Task, got {type(fn)}.")
+        return task, fn
+
+    def _make_dynamics_model(self) -> th.nn.Module:
+        cls = self.dynamics_model_class
+        if cls is None:
+            from torchrl_mbrl.models import DynamicsModel
+
+            cls = DynamicsModel
+        kwargs = dict(self.ensemble_kwargs)
+        kwargs.setdefault("task", self._task)
+        return cls(
+            self.obs_dim,
+            self.action_dim,
+            num_members=self.num_members,
+            num_elites=self.num_elites,
+            learn_reward=True,
+            device=self.device,
+            seed=self.seed,
+            **kwargs,
+        )
+
+    # --- schedule --------------------------------------------------------------------------
+    @property
+    def epoch(self) -> int:
+        """MBPO epoch of the current step: ``num_timesteps // epoch_length``."""
+        return int(self.num_timesteps // self.epoch_length)
+
+    @property
+    def rollout_length(self) -> int:
+        """Branch length at the current epoch (the global schedule)."""
+        min_epoch, max_epoch, min_len, max_len = self.rollout_schedule
+        if self.epoch <= min_epoch or max_epoch <= min_epoch:
+            return int(min_len if self.epoch <= min_epoch else max_len)
+        frac = min(1.0, (self.epoch - min_epoch) / (max_epoch - min_epoch))
+        return int(min_len + frac * (max_len - min_len))
+
+    def _model_pool_capacity(self, length: int) -> int:
+        rollouts_per_epoch = max(1, self.epoch_length // self.model_train_freq)
+        return self.model_retain_epochs * rollouts_per_epoch * self.rollout_batch_size * length
+
+    # --- training --------------------------------------------------------------------------
+    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        """Refit the model and refresh the model pool when due, then run SAC's updates."""
+        last = self._last_model_train_step
+        if last is None or self.num_timesteps - last >= self.model_train_freq:
+            self.train_dynamics_model()
+            self.generate_branches()
+            self._last_model_train_step = self.num_timesteps
+        self.replay_buffer.real_ratio = self.real_ratio
+        super().train(gradient_steps, batch_size)
+
+    def _unscale_action(self, scaled: th.Tensor) -> th.Tensor:
+        return self._action_low + 0.5 * (scaled + 1.0) * (self._action_high - self._action_low)
+
+    def _scale_action(self, action: th.Tensor) -> th.Tensor:
+        return 2.0 * (action - self._action_low) / (self._action_high - self._action_low) - 1.0
+
+    def train_dynamics_model(self) -> Any:
+        """
+        Fit :attr:`dynamics_model` on every real transition in the replay buffer.
+
+        :return: The model's fit report (also logged under ``model/``)
+        """
+        obs, act, nxt, rew, _ = self.replay_buffer.real_transitions()
+        if obs.shape[0] < 2:
+            raise ValueError("MBPO needs at least 2 real transitions before fitting the model.")
+        to = dict(device=self.device, dtype=th.float32)
+        report = self.dynamics_model.fit(
+            th.as_tensor(obs, **to),
+            self._unscale_action(th.as_tensor(act, **to)),
+            th.as_tensor(nxt, **to),
+            th.as_tensor(rew, **to),
+            **self.model_fit_kwargs,
+        )
+        self._num_model_fits += 1
+        self._log_fit_report(report)
+        return report
+
+    def _log_fit_report(self, report: Any) -> None:
+        self.logger.record("model/fits", self._num_model_fits)
+        if report is None:
+            return
+        fields = dataclasses.asdict(report) if dataclasses.is_dataclass(report) else {}
+        extra = fields.pop("extra", None) or {}
+        for key, value in {**fields, **dict(extra)}.items():
+            if key == "elites" and value is not None:
+                self.logger.record("model/elites", " ".join(str(int(e)) for e in value))
+            elif isinstance(value, numbers.Real) and math.isfinite(float(value)):
+                self.logger.record(f"model/{key}", float(value))
+
+    def _policy_obs(self, obs: th.Tensor) -> th.Tensor:
+        # SAC learns on VecNormalize-normalised observations; the model pool keeps raw ones
+        # (like SB3's buffers), so normalise here in torch for the branch policy.
+        env = self._vec_normalize_env
+        if env is None or not isinstance(env, VecNormalize) or not env.norm_obs:
+            return obs
+        mean = th.as_tensor(env.obs_rms.mean, dtype=obs.dtype, device=obs.device)
+        var = th.as_tensor(env.obs_rms.var, dtype=obs.dtype, device=obs.device)
+        return th.clamp((obs - mean) / th.sqrt(var + env.epsilon), -env.clip_obs, env.clip_obs)
+
+    @th.no_grad()
+    def generate_branches(self) -> dict[str, float]:
+        """
+        Roll the current policy through the model from real start states; fill the model pool.
+
+        All ``rollout_batch_size`` branches advance together, one batched policy call and one
+        batched model call per step, on torch tensors on ``device``. Terminated branches are
+        dropped from the following steps.
+
+        :return: Rollout statistics (also logged under ``model/``)
+        """
+        rb = self.replay_buffer
+        length = self.rollout_length
+        rb.resize_model_pool(self._model_pool_capacity(length))
+        n_real = rb.size() * rb.n_envs
+        gen = self._rollout_generator
+        start = th.randint(n_real, (self.rollout_batch_size,), generator=gen, device=self.device)
+        all_obs = rb.observations[: rb.size()].reshape(n_real, -1)
+        obs = th.as_tensor(all_obs[start.cpu().numpy()], dtype=th.float32, device=self.device)
+
+        self.policy.set_training_mode(False)
+        num_rows, reward_sum, num_done, num_uncertain = 0, 0.0, 0, 0
+        for _ in range(length):
+            if obs.shape[0] == 0:
+                break
+            scaled, _ = self.actor.action_log_prob(self._policy_obs(obs))
+            action = self._unscale_action(scaled)
+            next_obs, reward, _ = self.dynamics_model.sample(
+                obs, action, propagation="ts1", generator=gen
+            )
+            if reward is None:
+                raise ValueError("MBPO's dynamics model must learn the reward (learn_reward=True).")
+            done = self._termination(obs, action, next_obs).reshape(-1).to(th.bool)
+            keep = th.ones_like(done)
+            if self.rollout_disagreement_threshold is not None:
+                # Extension (not original MBPO): cut branches where the ensemble disagrees.
+                keep = self._disagreement(obs, action) <= self.rollout_disagreement_threshold
+                num_uncertain += int((~keep).sum())
+            if not bool(keep.all()):
+                obs, scaled, next_obs = obs[keep], scaled[keep], next_obs[keep]
+                reward, done = reward[keep], done[keep]
+            rb.add_model_rows(obs, scaled, next_obs, reward.reshape(-1), done)
+            num_rows += int(obs.shape[0])
+            reward_sum += float(reward.sum())
+            num_done += int(done.sum())
+            obs = next_obs[~done]
+        stats = {
+            "rollout_length": float(length),
+            "branch_transitions": float(num_rows),
+            "mean_branch_reward": reward_sum / max(num_rows, 1),
+            "branch_termination_rate": num_done / max(num_rows, 1),
+            "model_pool_size": float(rb.model_size()),
+            "epoch": float(self.epoch),
+        }
+        if self.rollout_disagreement_threshold is not None:
+            stats["disagreement_stops"] = float(num_uncertain)
+        for key, value in stats.items():
+            self.logger.record(f"model/{key}", value)
+        return stats
+
+    def _disagreement(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
+        pred = self.dynamics_model.predict(obs, action)
+        epistemic = _first_attr(pred, ("next_obs_epistemic_var", "epistemic_var"))
+        aleatoric = _first_attr(pred, ("next_obs_aleatoric_var", "aleatoric_var"))
+        return (epistemic / aleatoric.clamp_min(1e-12)).mean(dim=-1)
+
+    # --- save / load -----------------------------------------------------------------------
+    def _dynamics_optimizer_name(self) -> str | None:
+        model = self.__dict__.get("dynamics_model")
+        if model is None:
+            return None
+        for name in ("optimizer", "trainer.optimizer"):
+            obj: Any = model
+            for part in name.split("."):
+                obj = getattr(obj, part, None)
+            if isinstance(obj, th.optim.Optimizer):
+                return f"dynamics_model.{name}"
+        return None
+
+    def _excluded_save_params(self) -> list[str]:
+        return [
+            *super()._excluded_save_params(),
+            "dynamics_model",
+            "_task",
+            "_termination",
+            "_rollout_generator",
+            "_action_low",
+            "_action_high",
+        ]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        state_dicts, variables = super()._get_torch_save_params()
+        state_dicts = [*state_dicts, "dynamics_model"]
+        optim = self._dynamics_optimizer_name()
+        if optim is not None:
+            state_dicts.append(optim)
+        return state_dicts, variables
+
+    def set_parameters(
+        self,
+        load_path_or_dict: str | dict[str, Any],
+        exact_match: bool = True,
+        device: th.device | str = "auto",
+    ) -> None:
+        """
+        Load parameters from a zip file or a dict (see SB3's ``set_parameters``).
+
+        A zip saved by plain ``SAC`` holds no dynamics model: with ``exact_match=True`` it is
+        refused with a clear message; with ``exact_match=False`` its policy, critics and
+        optimisers warm-start this MBPO agent (the dynamics model keeps its initial weights).
+        """
+        params = load_path_or_dict
+        if not isinstance(params, Mapping):
+            from stable_baselines3.common.save_util import load_from_zip_file
+
+            _, params, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)
+        if exact_match and "dynamics_model" not in params:
+            raise ValueError(
+                "these parameters have no 'dynamics_model': they were probably saved by plain "
+                "SAC, not MBPO. To warm-start MBPO from a SAC agent, call "
+                "MBPO('MlpPolicy', env, ...).set_parameters(path, exact_match=False)."
+            )
+        super().set_parameters(dict(params), exact_match=exact_match, device=device)
+
+
+# --- helpers ---------------------------------------------------------------------------------
+def _check_schedule(schedule: tuple[int, int, int, int] | int) -> tuple[int, int, int, int]:
+    if isinstance(schedule, numbers.Integral):
+        schedule = (0, 1, int(schedule), int(schedule))
+    schedule = tuple(int(v) for v in schedule)  # type: ignore[assignment]
+    if len(schedule) != 4:
+        raise ValueError(
+            "rollout_schedule must be (min_epoch, max_epoch, min_length, max_length) or an int, "
+            f"got {schedule}."
+        )
+    min_epoch, max_epoch, min_len, max_len = schedule
+    if min_len < 1 or max_len < min_len or max_epoch < min_epoch:
+        raise ValueError(
+            "rollout_schedule needs 1 <= min_length <= max_length and min_epoch <= max_epoch, "
+            f"got {schedule}."
+        )
+    return schedule  # type: ignore[return-value]
+
+
+def _check_spaces(env: gym.Env | VecEnv) -> None:
+    act, obs = env.action_space, env.observation_space
+    if not isinstance(act, spaces.Box):
+        raise ValueError(
+            f"MBPO (like SAC) needs a continuous Box action space, got {act}. Use an env with "
+            "continuous actions, or a discrete-action algorithm such as SB3's DQN or PPO."
+        )
+    if isinstance(obs, spaces.Dict):
+        raise ValueError(f"{_FLATTEN_FIX} Got a Dict observation space {obs}.")
+    if not isinstance(obs, spaces.Box) or len(obs.shape) != 1:
+        raise ValueError(f"MBPO needs a flat Box observation space, got {obs}.")
+
+
+def _env_id(env: VecEnv) -> str | None:
+    try:
+        spec = env.get_attr("spec", indices=[0])[0]
+    except (AttributeError, IndexError):
+        return None
+    return getattr(spec, "id", None)
+
+
+def _first_attr(obj: Any, names: tuple[str, ...]) -> th.Tensor:
+    for name in names:
+        value = getattr(obj, name, None)
+        if value is not None:
+            return value
+    raise AttributeError(f"{type(obj).__name__} has none of {names}.")

@@ -227,7 +227,9 @@ class TestTaskMetadata:
         assert env.action_space.shape == (task.action_dim,)
         assert env.spec.max_episode_steps == task.max_episode_steps
         assert all(0 <= i < task.obs_dim for i in task.angle_dims)
-        assert task.preprocessed_obs_dim == task.obs_dim + len(task.angle_dims)
+        assert task.preprocessed_obs_dim == (
+            task.obs_dim + len(task.angle_dims) - len(task.model_input_exclude_dims)
+        )
         env.close()
 
     @pytest.mark.parametrize("env_id", LOCOMOTION)

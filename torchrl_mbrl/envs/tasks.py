@@ -44,6 +44,10 @@ class Task:
             ``None`` means the task never terminates (only truncation by time limit).
         angle_dims (tuple of int): observation indices that are raw angles; model inputs
             replace each by its ``(sin, cos)`` pair (see :meth:`obs_preprocess`).
+        model_input_exclude_dims (tuple of int): observation indices that the reward needs
+            but a dynamics model should not see as input (e.g. the absolute x position of
+            HalfCheetah/Hopper/Walker2d, which the dynamics do not depend on); dropped by
+            :meth:`obs_preprocess`. The model still predicts them (as deltas).
         goal_slices (Mapping[str, slice], optional): for goal envs, the slices of
             ``"observation"``, ``"achieved_goal"`` and ``"desired_goal"`` in the flat obs.
         make_kwargs (Mapping): keyword arguments that :func:`make_env` passes to
@@ -59,6 +63,7 @@ class Task:
     reward_fn: RewardFn
     termination_fn: RewardFn | None = None
     angle_dims: tuple[int, ...] = ()
+    model_input_exclude_dims: tuple[int, ...] = ()
     goal_slices: Mapping[str, slice] | None = None
     make_kwargs: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     notes: str = ""
@@ -98,18 +103,22 @@ class Task:
     # --- model-input preprocessing -----------------------------------------------------
     @property
     def preprocessed_obs_dim(self) -> int:
-        """Size of :meth:`obs_preprocess` output: ``obs_dim + len(angle_dims)``."""
-        return self.obs_dim + len(self.angle_dims)
+        """Size of :meth:`obs_preprocess` output."""
+        return self.obs_dim + len(self.angle_dims) - len(self.model_input_exclude_dims)
 
     def obs_preprocess(self, obs: torch.Tensor) -> torch.Tensor:
         """Model-input form of ``obs`` ``[..., obs_dim]`` -> ``[..., preprocessed_obs_dim]``.
 
-        Angle dimensions are replaced by ``sin`` and appended ``cos`` (non-angle dims keep
-        their order, then ``sin`` of each angle, then ``cos`` of each angle).
+        Dims in ``model_input_exclude_dims`` are dropped; angle dimensions are replaced by
+        their ``sin`` and ``cos`` (the other dims keep their order, then ``sin`` of each
+        angle, then ``cos`` of each angle).
         """
-        if not self.angle_dims:
+        if not self.angle_dims and not self.model_input_exclude_dims:
             return obs
-        keep = [i for i in range(obs.shape[-1]) if i not in self.angle_dims]
+        skip = set(self.angle_dims) | set(self.model_input_exclude_dims)
+        keep = [i for i in range(obs.shape[-1]) if i not in skip]
+        if not self.angle_dims:
+            return obs[..., keep]
         angles = obs[..., list(self.angle_dims)]
         return torch.cat([obs[..., keep], torch.sin(angles), torch.cos(angles)], dim=-1)
 

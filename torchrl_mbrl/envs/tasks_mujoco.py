@@ -259,6 +259,7 @@ _TASKS = [
         reward_fn=_half_cheetah_reward,
         angle_dims=(2,),
         make_kwargs=dict(_KEEP_X),
+        model_input_exclude_dims=(0,),
         notes="make_env keeps the root x (exclude_current_positions_from_observation=False): "
         "obs[0] is x, obs[1] z, obs[2] the root pitch (an angle dim: the cheetah can flip).",
         max_episode_steps=1000,
@@ -270,6 +271,7 @@ _TASKS = [
         reward_fn=_hopper_reward,
         termination_fn=_hopper_termination,
         make_kwargs=dict(_KEEP_X),
+        model_input_exclude_dims=(0,),
         notes="make_env keeps the root x (exclude_current_positions_from_observation=False): "
         "obs[0] is x, obs[1] z, obs[2] pitch. The env's |qvel| < 100 health check uses "
         "unclipped velocities the observation clips to [-10, 10]; the Task checks the "
@@ -283,6 +285,7 @@ _TASKS = [
         reward_fn=_walker2d_reward,
         termination_fn=_walker2d_termination,
         make_kwargs=dict(_KEEP_X),
+        model_input_exclude_dims=(0,),
         notes="make_env keeps the root x (exclude_current_positions_from_observation=False): "
         "obs[0] is x, obs[1] z, obs[2] pitch. No angle dims: pitch and joints never wrap "
         "before termination.",

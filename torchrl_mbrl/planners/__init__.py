@@ -1,1 +1,24 @@
-"""placeholder"""
+"""Planners: PETS's MPC planner (a torchrl ``MPCPlannerBase``), CEM/iCEM, particle objectives."""
+
+from torchrl_mbrl.planners.objectives import OBJECTIVES, ParticleObjective, sanitize_scores
+from torchrl_mbrl.planners.optimizers import (
+    CEMOptimizer,
+    ICEMOptimizer,
+    OptimResult,
+    colored_noise,
+    truncated_normal,
+)
+from torchrl_mbrl.planners.pets_planner import PROPAGATIONS, PETSPlanner
+
+__all__ = [
+    "OBJECTIVES",
+    "PROPAGATIONS",
+    "CEMOptimizer",
+    "ICEMOptimizer",
+    "OptimResult",
+    "PETSPlanner",
+    "ParticleObjective",
+    "colored_noise",
+    "sanitize_scores",
+    "truncated_normal",
+]

@@ -1,0 +1,448 @@
+"""Sampling-based optimisers over action sequences: CEM (as in PETS) and iCEM.
+
+Both work in normalised action units ``[-1, 1]`` (the planner maps them to the env's
+bounds) and maximise a batched score function ``score_fn(u [B, N, H, A]) -> [B, N]``.
+Samples always lie inside the bounds: Gaussian draws are mapped through the truncated
+normal's inverse CDF (a Gaussian copula, so iCEM's temporally correlated noise keeps its
+correlation), never clipped onto the bounds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+
+import torch
+
+from torchrl_mbrl.planners.objectives import sanitize_scores
+
+__all__ = [
+    "CEMOptimizer",
+    "ICEMOptimizer",
+    "OptimResult",
+    "colored_noise",
+    "truncated_normal",
+]
+
+ScoreFn = Callable[[torch.Tensor], torch.Tensor]
+
+
+def truncated_normal(
+    mean: torch.Tensor,
+    std: torch.Tensor,
+    z: torch.Tensor,
+    low: float = -1.0,
+    high: float = 1.0,
+) -> torch.Tensor:
+    """Map standard-normal draws ``z`` to draws of ``N(mean, std)`` truncated to ``[low, high]``.
+
+    Args:
+        mean (Tensor): broadcastable to ``z``; expected inside ``[low, high]``.
+        std (Tensor): broadcastable to ``z``, positive.
+        z (Tensor): standard-normal draws (white or temporally correlated).
+        low (float): lower bound.
+        high (float): upper bound.
+
+    Returns:
+        Tensor of ``z``'s shape and ``mean``'s dtype, inside ``[low, high]``.
+
+    Examples:
+        >>> z = torch.randn(1000, generator=torch.Generator().manual_seed(0))
+        >>> x = truncated_normal(torch.tensor(0.9), torch.tensor(0.5), z)
+        >>> bool(x.min() >= -1.0 and x.max() <= 1.0)
+        True
+    """
+    dtype = mean.dtype
+    # float64 for the CDF algebra: ndtri(1 - tiny) in float32 loses the upper tail.
+    m, s, z64 = mean.double(), std.double(), z.double()
+    cdf_low = torch.special.ndtr((low - m) / s)
+    cdf_high = torch.special.ndtr((high - m) / s)
+    u = cdf_low + torch.special.ndtr(z64) * (cdf_high - cdf_low)
+    u = u.clamp(1e-12, 1.0 - 1e-12)
+    x = m + s * torch.special.ndtri(u)
+    return x.clamp(low, high).to(dtype)
+
+
+def colored_noise(
+    beta: float,
+    shape: tuple[int, ...],
+    *,
+    generator: torch.Generator | None = None,
+    device: torch.device | str | None = None,
+    dtype: torch.dtype = torch.float32,
+) -> torch.Tensor:
+    """Gaussian noise with power spectrum ``~ 1 / f**beta`` along dim ``-2`` (time).
+
+    ``beta = 0`` is white noise; larger ``beta`` gives smoother action sequences (iCEM uses
+    2 to 4 for most tasks). Each sequence is scaled to unit marginal variance.
+
+    Args:
+        beta (float): the spectral exponent, ``>= 0``.
+        shape (tuple of int): ``(..., H, A)``.
+
+    Keyword Args:
+        generator (torch.Generator, optional): source of randomness.
+        device, dtype: of the result.
+
+    Returns:
+        Tensor ``shape``.
+
+    Examples:
+        >>> g = torch.Generator().manual_seed(0)
+        >>> colored_noise(2.0, (4, 15, 1), generator=g).shape
+        torch.Size([4, 15, 1])
+    """
+    *lead, horizon, adim = shape
+    if beta == 0.0 or horizon < 2:
+        return torch.randn(shape, generator=generator, device=device, dtype=dtype)
+    freqs = torch.fft.rfftfreq(horizon, device=device, dtype=torch.float64)
+    freqs[0] = 1.0 / horizon  # the lowest resolvable frequency stands in for DC
+    amp = freqs.pow(-beta / 2.0)
+    nf = freqs.numel()
+    re = torch.randn((*lead, nf, adim), generator=generator, device=device, dtype=torch.float64)
+    im = torch.randn((*lead, nf, adim), generator=generator, device=device, dtype=torch.float64)
+    im[..., 0, :] = 0.0  # DC term is real
+    if horizon % 2 == 0:
+        im[..., -1, :] = 0.0  # so is the Nyquist term
+    spectrum = torch.complex(re, im) * amp[:, None]
+    x = torch.fft.irfft(spectrum, n=horizon, dim=-2)
+    # Exact marginal variance of x_t (the same for every t): x_t = (X_0 + 2 sum_k Re(X_k
+    # e^{i w_k t}) + X_nyq (-1)^t) / H with independent real/imag parts of variance amp_k^2.
+    weights = torch.full((nf,), 4.0, dtype=torch.float64, device=device)
+    weights[0] = 1.0
+    if horizon % 2 == 0:
+        weights[-1] = 1.0
+    var = (weights * amp.pow(2)).sum() / horizon**2
+    return (x / var.sqrt()).to(dtype)
+
+
+@dataclasses.dataclass
+class OptimResult:
+    """What an optimiser call found (normalised action units).
+
+    Attributes:
+        mean (Tensor): ``[B, H, A]`` the final (momentum-smoothed) proposal mean.
+        std (Tensor): ``[B, H, A]`` the final proposal std.
+        best (Tensor): ``[B, H, A]`` the best sequence scored during the call.
+        best_score (Tensor): ``[B]`` its score (``-inf`` if every candidate was non-finite).
+        elites (Tensor): ``[B, K, H, A]`` the last iteration's elites (for iCEM's carry-over).
+        solution (Tensor): ``[B, H, A]`` what the optimiser returns (``mean`` or ``best``).
+        num_evaluated (int): candidate sequences scored per batch row.
+        elite_score_mean (Tensor): ``[B]`` mean score of the final elites (a diagnostic).
+    """
+
+    mean: torch.Tensor
+    std: torch.Tensor
+    best: torch.Tensor
+    best_score: torch.Tensor
+    elites: torch.Tensor
+    solution: torch.Tensor
+    num_evaluated: int
+    elite_score_mean: torch.Tensor
+
+
+class CEMOptimizer:
+    """The cross-entropy method as used by PETS, over ``[B]`` independent problems at once.
+
+    Each iteration draws ``num_candidates`` sequences from a diagonal Gaussian truncated to
+    ``[-1, 1]``, scores them, takes the ``top_k`` as elites and moves the proposal towards
+    the elite mean and std with momentum: ``mean <- alpha * mean + (1 - alpha) * elite_mean``
+    (likewise for the std, floored at ``min_std``). Non-finite scores rank last.
+
+    Args:
+        action_dim (int): ``A``.
+        horizon (int): ``H``.
+
+    Keyword Args:
+        num_candidates (int): population per iteration.
+        top_k (int): number of elites, ``1 <= top_k <= num_candidates``.
+        optim_steps (int): iterations per call.
+        alpha (float): momentum in ``[0, 1)``: weight of the previous proposal.
+        init_std (float): proposal std at the start of each call (normalised units; ``0.5``
+            is a quarter of the action range, as in PETS).
+        min_std (float): floor on the proposal std.
+        return_mode (str): ``"mean"`` (PETS: the smoothed mean) or ``"best"`` (the best
+            sequence scored in this call).
+        generator (torch.Generator, optional): all draws go through it.
+        device: where the samples are drawn.
+
+    Examples:
+        >>> opt = CEMOptimizer(1, 5, num_candidates=64, top_k=8, optim_steps=4,
+        ...                    generator=torch.Generator().manual_seed(0))
+        >>> target = torch.full((5, 1), 0.3)
+        >>> score = lambda u: -((u - target) ** 2).sum((-1, -2))   # u: [B, N, H, A]
+        >>> res = opt.optimize(score, torch.zeros(1, 5, 1))
+        >>> res.solution.shape, bool((res.solution - 0.3).abs().max() < 0.1)
+        (torch.Size([1, 5, 1]), True)
+    """
+
+    def __init__(
+        self,
+        action_dim: int,
+        horizon: int,
+        *,
+        num_candidates: int = 350,
+        top_k: int = 35,
+        optim_steps: int = 5,
+        alpha: float = 0.1,
+        init_std: float = 0.5,
+        min_std: float = 0.05,
+        return_mode: str = "mean",
+        generator: torch.Generator | None = None,
+        device: torch.device | str | None = None,
+    ) -> None:
+        if action_dim < 1 or horizon < 1:
+            raise ValueError(f"action_dim and horizon must be >= 1, got {action_dim}, {horizon}.")
+        if optim_steps < 1:
+            raise ValueError(f"optim_steps must be >= 1, got {optim_steps}.")
+        if not 1 <= top_k <= num_candidates:
+            raise ValueError(
+                f"need 1 <= top_k <= num_candidates, got top_k={top_k}, "
+                f"num_candidates={num_candidates}."
+            )
+        if not 0.0 <= alpha < 1.0:
+            raise ValueError(f"alpha (momentum) must be in [0, 1), got {alpha}.")
+        if not 0.0 < min_std <= init_std:
+            raise ValueError(f"need 0 < min_std <= init_std, got {min_std}, {init_std}.")
+        if return_mode not in ("mean", "best"):
+            raise ValueError(f"return_mode must be 'mean' or 'best', got {return_mode!r}.")
+        self.action_dim, self.horizon = int(action_dim), int(horizon)
+        self.num_candidates, self.top_k, self.optim_steps = num_candidates, top_k, optim_steps
+        self.alpha, self.init_std, self.min_std = float(alpha), float(init_std), float(min_std)
+        self.return_mode = return_mode
+        self.generator = generator
+        self.device = torch.device(device) if device is not None else None
+
+    # -- sampling ---------------------------------------------------------------------------
+    def _noise(self, shape: tuple[int, ...], dtype: torch.dtype, device: torch.device):
+        return torch.randn(shape, generator=self.generator, device=device, dtype=dtype)
+
+    def _sample(self, mean: torch.Tensor, std: torch.Tensor, n: int) -> torch.Tensor:
+        b = mean.shape[0]
+        z = self._noise((b, n, self.horizon, self.action_dim), mean.dtype, mean.device)
+        return truncated_normal(mean.unsqueeze(1), std.unsqueeze(1), z)
+
+    def _refit(
+        self,
+        mean: torch.Tensor,
+        std: torch.Tensor,
+        elites: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        elite_mean = elites.mean(dim=1)
+        # correction=0: well defined for top_k = 1 (torchrl's CEMPlanner yields NaN there).
+        elite_std = elites.std(dim=1, correction=0)
+        mean = self.alpha * mean + (1.0 - self.alpha) * elite_mean
+        std = (self.alpha * std + (1.0 - self.alpha) * elite_std).clamp_min(self.min_std)
+        return mean.clamp(-1.0, 1.0), std
+
+    @staticmethod
+    def _select(
+        candidates: torch.Tensor, scores: torch.Tensor, k: int
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        scores = sanitize_scores(scores)
+        top = scores.topk(k, dim=1)
+        idx = top.indices[..., None, None].expand(-1, -1, *candidates.shape[2:])
+        return candidates.gather(1, idx), top.values
+
+    def _score(self, score_fn: ScoreFn, candidates: torch.Tensor) -> torch.Tensor:
+        scores = score_fn(candidates)
+        if scores.shape != candidates.shape[:2]:
+            raise ValueError(
+                f"score_fn must return scores of shape [B, N] = {tuple(candidates.shape[:2])}, "
+                f"got {tuple(scores.shape)}."
+            )
+        return scores
+
+    def _check_init(self, init_mean: torch.Tensor) -> None:
+        if init_mean.dim() != 3 or init_mean.shape[1:] != (self.horizon, self.action_dim):
+            raise ValueError(
+                f"init_mean must be [B, H={self.horizon}, A={self.action_dim}], "
+                f"got {tuple(init_mean.shape)}."
+            )
+
+    @staticmethod
+    def _track_best(
+        best: torch.Tensor,
+        best_score: torch.Tensor,
+        elites: torch.Tensor,
+        elite_scores: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        better = elite_scores[:, 0] > best_score
+        best = torch.where(better[:, None, None], elites[:, 0], best)
+        return best, torch.where(better, elite_scores[:, 0], best_score)
+
+    # -- the loop ---------------------------------------------------------------------------
+    def optimize(
+        self,
+        score_fn: ScoreFn,
+        init_mean: torch.Tensor,
+        init_std: torch.Tensor | None = None,
+        prev_elites: torch.Tensor | None = None,
+    ) -> OptimResult:
+        """Maximise ``score_fn`` starting from ``init_mean``.
+
+        Args:
+            score_fn (Callable): ``u [B, N, H, A] -> scores [B, N]`` (higher is better).
+            init_mean (Tensor): ``[B, H, A]`` in ``[-1, 1]`` (e.g. the shifted last plan).
+            init_std (Tensor, optional): ``[B, H, A]``; defaults to ``init_std`` everywhere.
+            prev_elites (Tensor, optional): ignored by CEM (used by iCEM).
+
+        Returns:
+            :class:`OptimResult`.
+        """
+        del prev_elites
+        self._check_init(init_mean)
+        mean = init_mean.clamp(-1.0, 1.0)
+        std = torch.full_like(mean, self.init_std) if init_std is None else init_std
+        best = mean.clone()
+        best_score = torch.full(mean.shape[:1], -math.inf, dtype=mean.dtype, device=mean.device)
+        elites = elite_scores = None
+        for _ in range(self.optim_steps):
+            candidates = self._sample(mean, std, self.num_candidates)
+            elites, elite_scores = self._select(
+                candidates, self._score(score_fn, candidates), self.top_k
+            )
+            best, best_score = self._track_best(best, best_score, elites, elite_scores)
+            mean, std = self._refit(mean, std, elites)
+        assert elites is not None and elite_scores is not None
+        return OptimResult(
+            mean=mean,
+            std=std,
+            best=best,
+            best_score=best_score,
+            elites=elites,
+            solution=mean if self.return_mode == "mean" else best,
+            num_evaluated=self.num_candidates * self.optim_steps,
+            elite_score_mean=_finite_mean(elite_scores),
+        )
+
+    def evaluations_per_call(self) -> int:
+        """Candidate sequences scored per call and batch row."""
+        return self.num_candidates * self.optim_steps
+
+
+class ICEMOptimizer(CEMOptimizer):
+    """Improved CEM (Pinneri et al., 2020): same interface as :class:`CEMOptimizer`, plus
+
+    - colored-noise sampling with exponent ``beta`` (smoother, temporally correlated
+      action sequences);
+    - population decay: iteration ``i`` draws ``max(num_candidates * decay**-i, 2 * top_k)``
+      new candidates;
+    - elite carry-over: a ``keep_elites_fraction`` of the previous iteration's elites joins
+      the next population, and the same fraction of the previous *time step's* final elites
+      (shifted one step, see :meth:`shift_elites`) joins the first one;
+    - the proposal mean joins the last iteration's population;
+    - ``return_mode="best"`` (default): the best sequence found is executed.
+
+    Keyword Args:
+        beta (float): colored-noise exponent (``0`` = white noise).
+        population_decay (float): ``>= 1``.
+        keep_elites_fraction (float): in ``[0, 1]``.
+        **kwargs: as for :class:`CEMOptimizer`.
+
+    Examples:
+        >>> opt = ICEMOptimizer(1, 5, num_candidates=64, top_k=8, optim_steps=3,
+        ...                     generator=torch.Generator().manual_seed(0))
+        >>> score = lambda u: -(u - 0.3).pow(2).sum((-1, -2))
+        >>> res = opt.optimize(score, torch.zeros(2, 5, 1))
+        >>> res.solution.shape, res.num_evaluated < 64 * 3
+        (torch.Size([2, 5, 1]), True)
+    """
+
+    def __init__(
+        self,
+        action_dim: int,
+        horizon: int,
+        *,
+        beta: float = 2.0,
+        population_decay: float = 1.25,
+        keep_elites_fraction: float = 0.3,
+        return_mode: str = "best",
+        **kwargs,
+    ) -> None:
+        super().__init__(action_dim, horizon, return_mode=return_mode, **kwargs)
+        if beta < 0:
+            raise ValueError(f"beta (colored-noise exponent) must be >= 0, got {beta}.")
+        if population_decay < 1.0:
+            raise ValueError(f"population_decay must be >= 1, got {population_decay}.")
+        if not 0.0 <= keep_elites_fraction <= 1.0:
+            raise ValueError(f"keep_elites_fraction must be in [0, 1], got {keep_elites_fraction}.")
+        self.beta = float(beta)
+        self.population_decay = float(population_decay)
+        self.keep_elites_fraction = float(keep_elites_fraction)
+
+    @property
+    def num_kept_elites(self) -> int:
+        return round(self.keep_elites_fraction * self.top_k)
+
+    def population(self, iteration: int) -> int:
+        """New samples drawn at ``iteration`` (0-based)."""
+        n = int(self.num_candidates * self.population_decay ** (-iteration))
+        return max(n, 2 * self.top_k)
+
+    def _noise(self, shape: tuple[int, ...], dtype: torch.dtype, device: torch.device):
+        return colored_noise(self.beta, shape, generator=self.generator, device=device, dtype=dtype)
+
+    def shift_elites(self, elites: torch.Tensor) -> torch.Tensor:
+        """Elites ``[B, K, H, A]`` of the previous time step, shifted one step forward; the
+        new last step is drawn from the initial proposal (centre of the bounds)."""
+        centre = torch.zeros_like(elites[:, 0])
+        tail = self._sample(centre, torch.full_like(centre, self.init_std), elites.shape[1])
+        return torch.cat([elites[:, :, 1:], tail[:, :, -1:]], dim=2)
+
+    def optimize(
+        self,
+        score_fn: ScoreFn,
+        init_mean: torch.Tensor,
+        init_std: torch.Tensor | None = None,
+        prev_elites: torch.Tensor | None = None,
+    ) -> OptimResult:
+        """Maximise ``score_fn``; ``prev_elites`` ``[B, K', H, A]`` are the previous time step's
+        elites, already shifted (:meth:`shift_elites`)."""
+        self._check_init(init_mean)
+        mean = init_mean.clamp(-1.0, 1.0)
+        std = torch.full_like(mean, self.init_std) if init_std is None else init_std
+        best = mean.clone()
+        best_score = torch.full(mean.shape[:1], -math.inf, dtype=mean.dtype, device=mean.device)
+        kept = None
+        if prev_elites is not None and self.num_kept_elites > 0:
+            kept = prev_elites[:, : self.num_kept_elites].to(mean.dtype)
+        evaluated = 0
+        elites = elite_scores = None
+        for i in range(self.optim_steps):
+            parts = [self._sample(mean, std, self.population(i))]
+            if kept is not None:
+                parts.append(kept)
+            if i == self.optim_steps - 1:
+                parts.append(mean.unsqueeze(1))
+            candidates = torch.cat(parts, dim=1)
+            evaluated += candidates.shape[1]
+            k = min(self.top_k, candidates.shape[1])
+            elites, elite_scores = self._select(candidates, self._score(score_fn, candidates), k)
+            best, best_score = self._track_best(best, best_score, elites, elite_scores)
+            mean, std = self._refit(mean, std, elites)
+            kept = elites[:, : self.num_kept_elites] if self.num_kept_elites > 0 else None
+        assert elites is not None and elite_scores is not None
+        return OptimResult(
+            mean=mean,
+            std=std,
+            best=best,
+            best_score=best_score,
+            elites=elites,
+            solution=mean if self.return_mode == "mean" else best,
+            num_evaluated=evaluated,
+            elite_score_mean=_finite_mean(elite_scores),
+        )
+
+    def evaluations_per_call(self) -> int:
+        """Candidate sequences scored per call and batch row (with carried-over elites)."""
+        kept = self.num_kept_elites
+        return sum(self.population(i) + kept for i in range(self.optim_steps)) + 1
+
+
+def _finite_mean(scores: torch.Tensor) -> torch.Tensor:
+    finite = torch.isfinite(scores)
+    total = torch.where(finite, scores, torch.zeros_like(scores)).sum(dim=1)
+    count = finite.sum(dim=1)
+    return torch.where(count > 0, total / count.clamp_min(1), torch.full_like(total, math.nan))

@@ -139,8 +139,11 @@ def se_moment_match(
     V = (t * lb[:, :, None]).sum(1) * iell  # [E, D]
     C = cov @ V.transpose(0, 1)  # [D, E]
 
-    # ---- second moments over unordered output pairs (a <= b) --------------------------------
-    ia, ib = torch.triu_indices(E, E, device=beta.device)
+    # ---- second moments over unordered output pairs -----------------------------------------
+    # Diagonal pairs (a, a) first, so that Q[:E] is a view of the Q_aa the latent term needs.
+    ia_off, ib_off = torch.triu_indices(E, E, offset=1, device=beta.device)
+    ar = torch.arange(E, device=beta.device)
+    ia, ib = torch.cat([ar, ia_off]), torch.cat([ar, ib_off])
     iell2 = iell * iell
     ii = nu * iell2[:, None, :]  # Lambda_a^-1 nu  [E, n, D]
     logk = torch.log(signal_var)[:, None] - 0.5 * (nu * ii).sum(-1)  # log k_a(X_i, mean)
@@ -153,14 +156,23 @@ def se_moment_match(
     T = 0.5 * (T + T.transpose(-1, -2))
     iia, iib = ii[ia], ii[ib]  # [P, n, D]
     iaT = iia @ T
-    ibT = iib @ T
-    # log Q_ab[i, j] = log k_a(X_i) + log k_b(X_j) + z^T T z / 2 - log sqrt|R|,
-    # z = Lambda_a^-1 nu_i + Lambda_b^-1 nu_j, expanded so the n x n part is one matmul.
-    ra = logk[ia] + 0.5 * (iaT * iia).sum(-1)  # [P, n]
-    rb = logk[ib] + 0.5 * (ibT * iib).sum(-1)  # [P, n]
-    logQ = ra[:, :, None] + rb[:, None, :] + iaT @ iib.transpose(-1, -2)
-    Q = torch.exp(logQ - torch.log(_chol_prod_diag(Lab))[:, None, None])  # [P, n, n]
-    Ebb = torch.einsum("pi,pij,pj->p", beta[ia], Q, beta[ib])  # E[f_a f_b]
+    # log Q_ab[i, j] = log k_a(X_i) + log k_b(X_j) + z^T T z / 2 - log sqrt|R_ab|
+    # with z = Lambda_a^-1 nu_i + Lambda_b^-1 nu_j. Expanding z^T T z splits it into a row
+    # term, a column term and a rank-D cross term; appending the row and column terms as two
+    # extra columns makes the whole n x n exponent a single batched matmul (one memory pass).
+    ra = logk[ia] + 0.5 * (iaT * iia).sum(-1) - torch.log(_chol_prod_diag(Lab))[:, None]
+    rb = logk[ib] + 0.5 * ((iib @ T) * iib).sum(-1)  # [P, n]
+    ones = torch.ones_like(ra)[:, :, None]
+    left = torch.cat([iaT, ra[:, :, None], ones], -1)  # [P, n, D + 2]
+    right = torch.cat([iib, ones, rb[:, :, None]], -1)
+    # Diagonal and off-diagonal pairs as two tensors: slicing one big Q would cost a full
+    # zero-filled [P, n, n] gradient in the backward pass.
+    Qd = torch.exp(left[:E] @ right[:E].transpose(-1, -2))  # Q_aa  [E, n, n]
+    Ebb = (beta[:, None, :] @ (Qd @ beta[:, :, None])).reshape(-1)  # E[f_a^2]  [E]
+    if E > 1:
+        Qo = torch.exp(left[E:] @ right[E:].transpose(-1, -2))  # Q_ab, a < b  [P - E, n, n]
+        Ebb_off = (beta[ia_off, None, :] @ (Qo @ beta[ib_off, :, None])).reshape(-1)
+        Ebb = torch.cat([Ebb, Ebb_off])
 
     S = torch.zeros(E, E, dtype=Ebb.dtype, device=Ebb.device).index_put((ia, ib), Ebb)
     S = S + S.transpose(0, 1) - torch.diag(torch.diagonal(S))
@@ -168,9 +180,7 @@ def se_moment_match(
     if iK is not None:
         if iK.shape != (E, n, n):
             raise ValueError(f"iK must be [E, n, n] = {(E, n, n)}, got {tuple(iK.shape)}")
-        diag_pairs = ia == ib
-        Qaa = Q[diag_pairs]  # [E, n, n], in output order since triu lists (a, a) by a
-        exp_latent_var = signal_var - (iK * Qaa).sum((-1, -2))
+        exp_latent_var = signal_var - (iK * Qd).sum((-1, -2))
         S = S + torch.diag(exp_latent_var)
     S = 0.5 * (S + S.transpose(0, 1))
     return M, S, C

@@ -38,7 +38,8 @@ class ModelEnv(ModelBasedEnvBase):
     :meth:`reset` keeps a given ``td["observation"]`` (or draws one from ``initial_obs_fn``)
     and assigns members to the rows. Planners call ``rollout(..., auto_reset=False,
     break_when_any_done=False, tensordict=reset_td)``. A terminated row stays terminated: its
-    observation is frozen and its reward is 0 from then on.
+    observation is frozen and its reward is 0 from then on; the env never auto-resets
+    (:meth:`maybe_reset` is a no-op).
 
     Args:
         dynamics_model (DynamicsModel): the learned model (already fitted for useful rollouts).
@@ -200,6 +201,15 @@ class ModelEnv(ModelBasedEnvBase):
             batch_size=batch,
             device=self.device,
         )
+
+    def maybe_reset(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """No automatic resets: a terminated imagined particle is absorbing.
+
+        ``EnvBase.rollout(..., break_when_any_done=False)`` would otherwise restart done rows
+        from :meth:`reset`; for planning, their return must stop accruing instead (which
+        :meth:`_step` does for rows whose ``"terminated"`` is set).
+        """
+        return tensordict
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is not None:

@@ -291,9 +291,7 @@ class DynamicsModel(nn.Module):
         """Elite member ids drawn uniformly per row, long `[*batch_shape]`."""
         elites = self.elite_indices
         g = self.generator if generator is None else generator
-        pick = torch.randint(
-            elites.numel(), tuple(batch_shape), generator=g, device=elites.device
-        )
+        pick = torch.randint(elites.numel(), tuple(batch_shape), generator=g, device=elites.device)
         return elites[pick]
 
     def _grouped_forward(self, x: Tensor, member: Tensor) -> tuple[Tensor, Tensor]:

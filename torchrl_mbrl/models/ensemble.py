@@ -319,8 +319,9 @@ class GaussianEnsemble(nn.Module):
             EnsemblePrediction with `[B, out]` moments and `[E_elite, B, out]` member moments.
         """
         if x.dim() != 2:
-            raise ValueError(f"predict expects x of shape [B, {self.in_features}], got "
-                             f"{tuple(x.shape)}.")
+            raise ValueError(
+                f"predict expects x of shape [B, {self.in_features}], got {tuple(x.shape)}."
+            )
         elites = self.elite_indices
         all_members = elites.numel() == self.num_members
         mean, log_var = self(x, None if all_members else elites)
@@ -374,9 +375,7 @@ class GaussianEnsemble(nn.Module):
         # a fitted state_dict loads into a fresh ensemble.
         key = prefix + "elite_indices"
         if key in state_dict:
-            self.elite_indices = torch.empty_like(self.elite_indices).resize_(
-                state_dict[key].shape
-            )
+            self.elite_indices = torch.empty_like(self.elite_indices).resize_(state_dict[key].shape)
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def extra_repr(self) -> str:

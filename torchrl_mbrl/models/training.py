@@ -17,6 +17,8 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor
 
+from torchrl_mbrl.models.metrics import calibration
+
 if TYPE_CHECKING:
     from torchrl_mbrl.models.ensemble import GaussianEnsemble
 
@@ -42,8 +44,8 @@ class FitReport:
         member_holdout_mse (list[float]): per member.
         num_train (int): training rows; num_holdout (int): holdout rows.
         grad_steps (int): optimiser steps taken.
-        history (list[dict]): per-epoch ``{"epoch", "train_loss", "holdout_score"}``
-            (the score is the holdout metric averaged over members).
+        history (list[dict]): per-epoch ``{"epoch", "train_loss", "holdout_score",
+            "member_holdout_score"}`` (the holdout metric, averaged over / per member).
         extra (dict): anything else (e.g. calibration filled in by
             :class:`~torchrl_mbrl.models.DynamicsModel`).
     """
@@ -59,7 +61,7 @@ class FitReport:
     num_train: int = 0
     num_holdout: int = 0
     grad_steps: int = 0
-    history: list[dict[str, float]] = dataclasses.field(default_factory=list)
+    history: list[dict[str, Any]] = dataclasses.field(default_factory=list)
     extra: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
@@ -207,6 +209,14 @@ class EnsembleTrainer:
         n = inputs.shape[0] * targets.shape[-1]
         return nll / n, mse / n
 
+    def bootstrap_indices(self, num_train: int) -> Tensor:
+        """Long `[E, num_train]` training-row indices of each member (with replacement when
+        ``bootstrap``, else every row once for every member)."""
+        E = self.model.num_members
+        if self.bootstrap:
+            return torch.randint(num_train, (E, num_train), generator=self.generator)
+        return torch.arange(num_train).expand(E, -1)
+
     def _check(self, inputs: Tensor, targets: Tensor) -> tuple[Tensor, Tensor]:
         m = self.model
         if inputs.dim() != 2 or targets.dim() != 2 or inputs.shape[0] != targets.shape[0]:
@@ -273,10 +283,7 @@ class EnsembleTrainer:
         has_holdout = hold_x is not train_x
         num_train = train_x.shape[0]
         E = self.model.num_members
-        if self.bootstrap:
-            boot = torch.randint(num_train, (E, num_train), generator=g).to(dev)
-        else:
-            boot = torch.arange(num_train, device=dev).expand(E, -1)
+        boot = self.bootstrap_indices(num_train).to(dev)
         batch_size = min(self.batch_size, num_train)
 
         def score() -> Tensor:
@@ -288,7 +295,7 @@ class EnsembleTrainer:
         epochs_since = 0
         epochs = 0
         steps = 0
-        history: list[dict[str, float]] = []
+        history: list[dict[str, Any]] = []
         cap = self.max_epochs if max_epochs is None else int(max_epochs)
         epoch_iter: Any = range(cap)
         if progress:
@@ -324,6 +331,7 @@ class EnsembleTrainer:
                     "epoch": float(epochs),
                     "train_loss": running / max(nb, 1),
                     "holdout_score": float(current.mean()),
+                    "member_holdout_score": current.tolist(),
                 }
             )
             if progress:
@@ -340,6 +348,12 @@ class EnsembleTrainer:
         elites = torch.argsort(rank_by)[: self.model.num_elites]
         self.model.set_elites(elites)
         nll_t, mse_t = self.evaluate(train_x, train_y)
+        extra: dict[str, Any] = {}
+        if not self.model.deterministic:
+            # Coverage is invariant to a per-dimension affine map, so these hold in the
+            # caller's units even when the targets were standardised.
+            pred = self.model.predict(hold_x[:20000])
+            extra.update(calibration(pred.mean, pred.total_var, hold_y[:20000]))
         return FitReport(
             train_nll=float(nll_t[elites].mean()),
             holdout_nll=float(nll_h[elites].mean()),
@@ -353,6 +367,7 @@ class EnsembleTrainer:
             num_holdout=hold_x.shape[0] if has_holdout else 0,
             grad_steps=steps,
             history=history,
+            extra=extra,
         )
 
     # ------------------------------------------------------------------------------------
@@ -361,7 +376,8 @@ class EnsembleTrainer:
         # (log-variance bounds, elite buffer) do not.
         E = self.model.num_members
         return [
-            k for k, v in state.items()
+            k
+            for k, v in state.items()
             if k.startswith(("layers.",)) and v.dim() == 3 and v.shape[0] == E
         ]
 

@@ -209,6 +209,21 @@ class MixedReplayBuffer(ReplayBuffer):
         done = (self.dones[:n] * (1 - self.timeouts[:n])).reshape(-1)
         return obs, act, nxt, rew, done
 
+    def latest_transitions(self, steps: int) -> tuple[np.ndarray, ...]:
+        """
+        :param steps: How many of the newest env steps (each ``n_envs`` transitions)
+        :return: Those transitions, as :meth:`real_transitions`
+        """
+        steps = min(int(steps), self.size())
+        idx = (np.arange(self.pos - steps, self.pos)) % self.buffer_size
+        n = steps * self.n_envs
+        obs = self.observations[idx].reshape(n, -1)
+        nxt = self.next_observations[idx].reshape(n, -1)
+        act = self.actions[idx].reshape(n, -1)
+        rew = self.rewards[idx].reshape(-1)
+        done = (self.dones[idx] * (1 - self.timeouts[idx])).reshape(-1)
+        return obs, act, nxt, rew, done
+
     # --- sampling --------------------------------------------------------------------------
     @property
     def device(self) -> th.device:

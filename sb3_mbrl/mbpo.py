@@ -217,9 +217,10 @@ class MBPO(SAC):
                 "MBPO.load cannot restore it; warm-start instead with "
                 "MBPO('MlpPolicy', env, ...).set_parameters(path, exact_match=False)."
             )
-        if not isinstance(self.observation_space, spaces.Box) or len(
-            self.observation_space.shape
-        ) != 1:
+        if (
+            not isinstance(self.observation_space, spaces.Box)
+            or len(self.observation_space.shape) != 1
+        ):
             raise ValueError(f"{_FLATTEN_FIX} Got observation space {self.observation_space}.")
         super()._setup_model()
         self.obs_dim = int(self.observation_space.shape[0])
@@ -329,10 +330,12 @@ class MBPO(SAC):
 
         :return: The model's fit report (also logged under ``model/``)
         """
+        to = dict(device=self.device, dtype=th.float32)
+        if self._num_model_fits > 0 and self._last_model_train_step is not None:
+            self._log_fresh_calibration(self.num_timesteps - self._last_model_train_step)
         obs, act, nxt, rew, _ = self.replay_buffer.real_transitions()
         if obs.shape[0] < 2:
             raise ValueError("MBPO needs at least 2 real transitions before fitting the model.")
-        to = dict(device=self.device, dtype=th.float32)
         report = self.dynamics_model.fit(
             th.as_tensor(obs, **to),
             self._unscale_action(th.as_tensor(act, **to)),
@@ -343,6 +346,28 @@ class MBPO(SAC):
         self._num_model_fits += 1
         self._log_fit_report(report)
         return report
+
+    @th.no_grad()
+    def _log_fresh_calibration(self, env_steps: int) -> None:
+        # The transitions collected since the last fit are out-of-sample for the current model:
+        # score its one-step predictions on them before refitting (coverage of the central 68%
+        # and 95% Gaussian intervals of the total variance; ideal 0.683 and 0.954).
+        steps = env_steps // max(self.n_envs, 1)
+        if steps < 1:
+            return
+        to = dict(device=self.device, dtype=th.float32)
+        obs, act, nxt, rew, _ = (
+            th.as_tensor(x, **to) for x in self.replay_buffer.latest_transitions(steps)
+        )
+        pred = self.dynamics_model.predict(obs, self._unscale_action(act))
+        err = nxt - pred.next_obs_mean
+        z = err.abs() / pred.total_var.clamp_min(1e-12).sqrt()
+        self.logger.record("model/fresh_obs_mse", float(err.pow(2).mean()))
+        self.logger.record("model/fresh_coverage_68", float((z <= 1.0).float().mean()))
+        self.logger.record("model/fresh_coverage_95", float((z <= 1.96).float().mean()))
+        if getattr(pred, "reward_mean", None) is not None:
+            reward_mse = float((rew - pred.reward_mean).pow(2).mean())
+            self.logger.record("model/fresh_reward_mse", reward_mse)
 
     def _log_fit_report(self, report: Any) -> None:
         self.logger.record("model/fits", self._num_model_fits)
@@ -391,7 +416,7 @@ class MBPO(SAC):
         for _ in range(length):
             if obs.shape[0] == 0:
                 break
-            scaled, _ = self.actor.action_log_prob(self._policy_obs(obs))
+            scaled = self.actor(self._policy_obs(obs), deterministic=False)
             action = self._unscale_action(scaled)
             next_obs, reward, _ = self.dynamics_model.sample(
                 obs, action, propagation="ts1", generator=gen
@@ -428,9 +453,7 @@ class MBPO(SAC):
 
     def _disagreement(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
         pred = self.dynamics_model.predict(obs, action)
-        epistemic = _first_attr(pred, ("next_obs_epistemic_var", "epistemic_var"))
-        aleatoric = _first_attr(pred, ("next_obs_aleatoric_var", "aleatoric_var"))
-        return (epistemic / aleatoric.clamp_min(1e-12)).mean(dim=-1)
+        return (pred.epistemic_var / pred.aleatoric_var.clamp_min(1e-12)).mean(dim=-1)
 
     # --- save / load -----------------------------------------------------------------------
     def _dynamics_optimizer_name(self) -> str | None:
@@ -529,11 +552,3 @@ def _env_id(env: VecEnv) -> str | None:
     except (AttributeError, IndexError):
         return None
     return getattr(spec, "id", None)
-
-
-def _first_attr(obj: Any, names: tuple[str, ...]) -> th.Tensor:
-    for name in names:
-        value = getattr(obj, name, None)
-        if value is not None:
-            return value
-    raise AttributeError(f"{type(obj).__name__} has none of {names}.")

@@ -1,0 +1,268 @@
+"""MBPO as a drop-in SB3 SAC: training loop, branches, save/load, determinism, bad input."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+
+from sb3_mbrl import MBPO, MixedReplayBuffer
+from torchrl_mbrl.models import DynamicsModel
+
+
+def tiny(**overrides: Any) -> dict[str, Any]:
+    """Small networks and few steps: the whole file must stay within CI's budget."""
+    kwargs: dict[str, Any] = dict(
+        rollout_schedule=2,
+        rollout_batch_size=64,
+        model_train_freq=100,
+        epoch_length=100,
+        num_members=3,
+        num_elites=2,
+        gradient_steps=1,
+        learning_starts=100,
+        batch_size=32,
+        ensemble_kwargs=dict(hidden_sizes=(16, 16), trainer_kwargs=dict(max_epochs=3, min_steps=0)),
+        policy_kwargs=dict(net_arch=[16, 16]),
+        seed=0,
+    )
+    kwargs.update(overrides)
+    return kwargs
+
+
+class _Recorder:
+    """A termination function that records what it is called with (env units)."""
+
+    def __init__(self, fn: Any = None) -> None:
+        self.fn = fn
+        self.calls: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
+
+    def __call__(self, obs: torch.Tensor, action: torch.Tensor, nxt: torch.Tensor) -> torch.Tensor:
+        self.calls.append((obs.clone(), action.clone(), nxt.clone()))
+        if self.fn is None:
+            return torch.zeros(nxt.shape[:-1], dtype=torch.bool)
+        return self.fn(obs, action, nxt)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> MBPO:
+    """One short Pendulum run shared by the read-only checks below."""
+    model = MBPO("MlpPolicy", "Pendulum-v1", **tiny())
+    model.learn(300)
+    return model
+
+
+class TestMBPOTraining:
+    def test_learns_a_few_hundred_steps(self, trained: MBPO) -> None:
+        assert isinstance(trained, SAC)
+        assert isinstance(trained.replay_buffer, MixedReplayBuffer)
+        assert isinstance(trained.dynamics_model, DynamicsModel)
+        assert trained.dynamics_model.learn_reward
+        assert trained.num_timesteps == 300
+        # fits at steps 101 and 201 (model_train_freq=100); the pool retains one epoch
+        # (epoch_length / model_train_freq = 1 rollout) of 64 branches x 2 steps
+        assert trained._num_model_fits == 2
+        assert trained.replay_buffer.model_buffer_size == 2 * 64
+        assert trained.replay_buffer.model_size() == 2 * 64
+        logged = trained.logger.name_to_value
+        for key in (
+            "model/holdout_nll",
+            "model/holdout_mse",
+            "model/fresh_coverage_68",
+            "model/rollout_length",
+            "model/model_pool_size",
+            "model/mean_branch_reward",
+            "train/critic_loss",
+        ):
+            assert key in logged, key
+        assert logged["model/elites"].count(" ") == 1  # two elites
+
+    def test_model_fit_on_env_units_and_pool_in_buffer_scale(self, trained: MBPO) -> None:
+        # Pendulum's torque is in [-2, 2]: the model's action inputs must be in those units,
+        # the pool's actions in SB3's [-1, 1] scale.
+        pool = trained.replay_buffer.model_pool()
+        assert pool["actions"].abs().max() <= 1.0
+        assert pool["actions"].abs().max() > 0.5
+        _, act, _, _, _ = trained.replay_buffer.real_transitions()
+        assert np.abs(act).max() <= 1.0
+        # input normaliser statistics of the action column match env units (std of U(-2, 2))
+        action_std = float(trained.dynamics_model.input_std[-1])
+        assert 0.9 < action_std < 1.4, action_std
+        assert torch.isfinite(pool["next_observations"]).all()
+
+    def test_mixed_batch_real_fraction(self, trained: MBPO) -> None:
+        trained.replay_buffer.real_ratio = 0.25
+        assert trained.replay_buffer.num_real_samples(256) == 64
+        assert trained.replay_buffer.sample(256).observations.shape == (256, 3)
+        trained.replay_buffer.real_ratio = trained.real_ratio
+
+    def test_sb3_api_keeps_working(self, tmp_path: Path) -> None:
+        calls = {"n": 0}
+
+        class Count(BaseCallback):
+            def _on_step(self) -> bool:
+                calls["n"] += 1
+                return True
+
+        env = make_vec_env("Pendulum-v1", n_envs=2, seed=0)
+        model = MBPO("MlpPolicy", env, **tiny(verbose=0))
+        model.learn(220, callback=Count(), progress_bar=True)
+        assert calls["n"] == 110  # one callback step per vec step
+        assert model._env_id == "Pendulum-v1"
+        assert model.replay_buffer.model_size() > 0
+        mean, _ = evaluate_policy(model, env, n_eval_episodes=2)
+        assert np.isfinite(mean)
+        action, _ = model.predict(env.reset(), deterministic=True)
+        assert action.shape == (2, 1)
+
+
+class TestBranches:
+    def test_terminations_from_task_fn_and_branches_stop(self) -> None:
+        # Terminate where the model's next cos(theta) < 0: about half the rows.
+        rec = _Recorder(lambda o, a, n: n[..., 0] < 0)
+        model = MBPO(
+            "MlpPolicy", "Pendulum-v1", **tiny(termination_fn=rec, model_train_freq=10_000)
+        )
+        model.learn(150)  # one fit and one rollout, at step 101
+        pool = model.replay_buffer.model_pool()
+        done = pool["dones"].bool()
+        assert torch.equal(done, pool["next_observations"][:, 0] < 0)
+        assert bool((pool["timeouts"] == 0).all())
+        assert 0 < int(done[:64].sum()) < 64
+        # step 2 continues only the branches that did not terminate at step 1
+        assert model.replay_buffer.model_size() == 64 + (64 - int(done[:64].sum()))
+        torch.testing.assert_close(
+            pool["observations"][64:], pool["next_observations"][:64][~done[:64]]
+        )
+        # the termination function sees env-unit actions; the pool keeps them scaled
+        called_actions = torch.cat([c[1] for c in rec.calls])
+        torch.testing.assert_close(called_actions / 2.0, pool["actions"])
+        # sampled model batch: dones = termination, timeouts 0
+        batch = model.replay_buffer.sample(128)
+        n_real = model.replay_buffer.num_real_samples(128)
+        model_part = batch.dones[n_real:, 0].bool()
+        assert torch.equal(model_part, batch.next_observations[n_real:, 0] < 0)
+
+    def test_default_termination_is_registered_task(self) -> None:
+        from torchrl_mbrl.envs import get_task, make_env
+
+        model = MBPO("MlpPolicy", make_env("InvertedPendulum-v5"), **tiny())
+        task = get_task("InvertedPendulum-v5")
+        assert model._task is task
+        obs = torch.tensor([[0.0, 0.5, 0.0, 0.0], [0.0, 0.1, 0.0, 0.0]])
+        assert model._termination(obs, torch.zeros(2, 1), obs).tolist() == [True, False]
+
+    def test_rollout_schedule_and_pool_capacity(self) -> None:
+        model = MBPO(
+            "MlpPolicy",
+            "Pendulum-v1",
+            **tiny(rollout_schedule=(2, 4, 1, 5), epoch_length=100, model_train_freq=50),
+        )
+        lengths = []
+        for steps in (0, 200, 250, 300, 400, 1000):
+            model.num_timesteps = steps
+            lengths.append(model.rollout_length)
+        assert lengths == [1, 1, 1, 3, 5, 5]
+        # retain 1 epoch = 2 rollouts of 64 branches x length
+        assert model._model_pool_capacity(3) == 2 * 64 * 3
+
+    def test_disagreement_extension_off_by_default_and_cuts_branches(self) -> None:
+        assert MBPO("MlpPolicy", "Pendulum-v1", **tiny()).rollout_disagreement_threshold is None
+        model = MBPO("MlpPolicy", "Pendulum-v1", **tiny(rollout_disagreement_threshold=0.0))
+        model.learn(150)
+        # disagreement is positive everywhere, so a zero threshold stores nothing
+        assert model.replay_buffer.model_size() == 0
+        assert model.logger.name_to_value["model/disagreement_stops"] == 64
+
+
+class TestSaveLoad:
+    def test_round_trip_predict_model_and_continue(self, trained: MBPO, tmp_path: Path) -> None:
+        path = tmp_path / "mbpo.zip"
+        trained.save(path)
+        loaded = MBPO.load(path, env=make_vec_env("Pendulum-v1", n_envs=1, seed=1))
+        obs = np.random.default_rng(0).normal(size=(8, 3)).astype(np.float32)
+        np.testing.assert_array_equal(
+            loaded.predict(obs, deterministic=True)[0], trained.predict(obs, deterministic=True)[0]
+        )
+        o, a = torch.as_tensor(obs), torch.ones(8, 1)
+        p0, p1 = trained.dynamics_model.predict(o, a), loaded.dynamics_model.predict(o, a)
+        torch.testing.assert_close(p1.next_obs_mean, p0.next_obs_mean)
+        torch.testing.assert_close(p1.reward_mean, p0.reward_mean)
+        torch.testing.assert_close(
+            loaded.dynamics_model.input_std, trained.dynamics_model.input_std
+        )
+        torch.testing.assert_close(
+            loaded.dynamics_model.elite_indices, trained.dynamics_model.elite_indices
+        )
+        s0 = trained.dynamics_model.trainer.optimizer.state_dict()["state"]
+        s1 = loaded.dynamics_model.trainer.optimizer.state_dict()["state"]
+        assert len(s0) > 0 and s0.keys() == s1.keys()
+        torch.testing.assert_close(s1[0]["exp_avg"], s0[0]["exp_avg"])
+        assert loaded._num_model_fits == 2 and loaded.num_timesteps == 300
+        # load then learn continues (the model is refit on the loaded replay buffer)
+        rb_path = tmp_path / "rb.pkl"
+        trained.save_replay_buffer(rb_path)
+        loaded.load_replay_buffer(rb_path)
+        assert loaded.replay_buffer.model_size() == trained.replay_buffer.model_size()
+        loaded.learn(100, reset_num_timesteps=False)
+        assert loaded.num_timesteps == 400 and loaded._num_model_fits == 3
+
+    def test_plain_sac_zip_refused_or_warm_start(self, tmp_path: Path) -> None:
+        path = tmp_path / "sac.zip"
+        sac = SAC("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(net_arch=[16, 16]), seed=0)
+        sac.save(path)
+        with pytest.raises(ValueError, match="plain SAC"):
+            MBPO.load(path)
+        model = MBPO("MlpPolicy", "Pendulum-v1", **tiny())
+        with pytest.raises(ValueError, match="exact_match=False"):
+            model.set_parameters(str(path))
+        model.set_parameters(str(path), exact_match=False)
+        for p_sac, p_mbpo in zip(sac.policy.parameters(), model.policy.parameters()):
+            torch.testing.assert_close(p_mbpo, p_sac)
+
+
+class TestDeterminism:
+    def test_two_seeded_runs_identical_on_cpu(self) -> None:
+        runs = []
+        for _ in range(2):
+            model = MBPO("MlpPolicy", "Pendulum-v1", **tiny(seed=3, device="cpu"))
+            model.learn(220)
+            runs.append(model)
+        a, b = runs
+        for pa, pb in zip(a.policy.parameters(), b.policy.parameters()):
+            assert torch.equal(pa, pb)
+        for pa, pb in zip(a.dynamics_model.parameters(), b.dynamics_model.parameters()):
+            assert torch.equal(pa, pb)
+        for key, value in a.replay_buffer.model_pool().items():
+            assert torch.equal(value, b.replay_buffer.model_pool()[key]), key
+
+
+class TestBadInput:
+    def test_discrete_actions_fail_early(self) -> None:
+        with pytest.raises(ValueError, match="continuous Box action space"):
+            MBPO("MlpPolicy", "CartPole-v1")
+
+    def test_raw_dict_obs_fail_early_naming_make_env(self) -> None:
+        import gymnasium_robotics
+
+        gym.register_envs(gymnasium_robotics)
+        env = gym.make("FetchReachDense-v4")
+        with pytest.raises(ValueError, match="make_env"):
+            MBPO("MultiInputPolicy", env)
+        env.close()
+
+    def test_missing_termination_names_the_argument(self) -> None:
+        with pytest.raises(ValueError, match="termination_fn"):
+            MBPO("MlpPolicy", "MountainCarContinuous-v0", **tiny())
+
+    def test_bad_schedule(self) -> None:
+        with pytest.raises(ValueError, match="rollout_schedule"):
+            MBPO("MlpPolicy", "Pendulum-v1", **tiny(rollout_schedule=(0, 10, 5, 1)))

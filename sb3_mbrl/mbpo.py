@@ -180,6 +180,8 @@ class MBPO(SAC):
         self._env_id: str | None = None
         self._last_model_train_step: int | None = None
         self._num_model_fits = 0
+        # latest model/* values, kept after the logger dumps (read by sb3_mbrl.cli's rows)
+        self.model_stats: dict[str, float] = {}
 
         rb_kwargs = dict(replay_buffer_kwargs or {})
         rb_kwargs.setdefault("real_ratio", self.real_ratio)
@@ -347,6 +349,10 @@ class MBPO(SAC):
         self._log_fit_report(report)
         return report
 
+    def _record(self, key: str, value: float) -> None:
+        self.logger.record(f"model/{key}", value)
+        self.model_stats[key] = float(value)
+
     @th.no_grad()
     def _log_fresh_calibration(self, env_steps: int) -> None:
         # The transitions collected since the last fit are out-of-sample for the current model:
@@ -362,15 +368,15 @@ class MBPO(SAC):
         pred = self.dynamics_model.predict(obs, self._unscale_action(act))
         err = nxt - pred.next_obs_mean
         z = err.abs() / pred.total_var.clamp_min(1e-12).sqrt()
-        self.logger.record("model/fresh_obs_mse", float(err.pow(2).mean()))
-        self.logger.record("model/fresh_coverage_68", float((z <= 1.0).float().mean()))
-        self.logger.record("model/fresh_coverage_95", float((z <= 1.96).float().mean()))
+        self._record("fresh_obs_mse", float(err.pow(2).mean()))
+        self._record("fresh_coverage_68", float((z <= 1.0).float().mean()))
+        self._record("fresh_coverage_95", float((z <= 1.96).float().mean()))
         if getattr(pred, "reward_mean", None) is not None:
             reward_mse = float((rew - pred.reward_mean).pow(2).mean())
-            self.logger.record("model/fresh_reward_mse", reward_mse)
+            self._record("fresh_reward_mse", reward_mse)
 
     def _log_fit_report(self, report: Any) -> None:
-        self.logger.record("model/fits", self._num_model_fits)
+        self._record("fits", self._num_model_fits)
         if report is None:
             return
         fields = dataclasses.asdict(report) if dataclasses.is_dataclass(report) else {}
@@ -379,7 +385,7 @@ class MBPO(SAC):
             if key == "elites" and value is not None:
                 self.logger.record("model/elites", " ".join(str(int(e)) for e in value))
             elif isinstance(value, numbers.Real) and math.isfinite(float(value)):
-                self.logger.record(f"model/{key}", float(value))
+                self._record(key, float(value))
 
     def _policy_obs(self, obs: th.Tensor) -> th.Tensor:
         # SAC learns on VecNormalize-normalised observations; the model pool keeps raw ones
@@ -448,7 +454,7 @@ class MBPO(SAC):
         if self.rollout_disagreement_threshold is not None:
             stats["disagreement_stops"] = float(num_uncertain)
         for key, value in stats.items():
-            self.logger.record(f"model/{key}", value)
+            self._record(key, value)
         return stats
 
     def _disagreement(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -266,3 +267,41 @@ class TestBadInput:
     def test_bad_schedule(self) -> None:
         with pytest.raises(ValueError, match="rollout_schedule"):
             MBPO("MlpPolicy", "Pendulum-v1", **tiny(rollout_schedule=(0, 10, 5, 1)))
+
+
+class TestCLI:
+    def test_mbrl_train_mbpo_writes_run_directory(self, tmp_path: Path) -> None:
+        from torchrl_mbrl.cli import main
+
+        out = tmp_path / "run"
+        argv = [
+            "train", "mbpo", "--env", "Pendulum-v1", "--steps", "200", "--seed", "0",
+            "--out", str(out), "--eval-freq", "100", "--eval-episodes", "1",
+            "--gradient-steps", "1", "--learning-starts", "100", "--batch-size", "32",
+            "--rollout-schedule", "1", "--rollout-batch-size", "32", "--model-train-freq", "100",
+            "--num-members", "2", "--num-elites", "1", "--model-hidden", "8",
+            "--model-max-epochs", "2", "--net-arch", "8",
+        ]  # fmt: skip
+        assert main(argv) == 0
+        for name in ("config.json", "progress.csv", "progress.json", "learning_curve.png"):
+            assert (out / name).is_file(), name
+        assert (out / "sb3" / "progress.csv").is_file() and (out / "model.zip").is_file()
+        rows = json.loads((out / "progress.json").read_text())
+        assert [r["env_steps"] for r in rows] == [0, 100, 200]
+        assert all(np.isfinite(r["return"]) for r in rows)
+        assert "model_holdout_nll" in rows[-1] and "model_rollout_length" in rows[-1]
+        assert isinstance(MBPO.load(out / "model.zip"), MBPO)
+
+
+def test_vec_normalize_env_runs() -> None:
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    env = VecNormalize(make_vec_env("Pendulum-v1", n_envs=1, seed=0))
+    model = MBPO("MlpPolicy", env, **tiny())
+    model.learn(150)
+    pool = model.replay_buffer.model_pool()
+    # branch starts are raw (unnormalised) real observations, like SB3's buffers
+    assert model.replay_buffer.model_size() == 128
+    obs, *_ = model.replay_buffer.real_transitions()
+    starts = pool["observations"][:64].numpy()
+    assert all(bool((np.abs(obs - s).sum(1) < 1e-5).any()) for s in starts)

@@ -1,0 +1,50 @@
+"""MBPO vs SAC on InvertedPendulum-v5 at 3,000 env steps.
+
+Variants (same seeds, same env steps, same evaluation: 5 deterministic episodes every 500
+steps on a separately seeded env):
+
+- ``mbpo``: MBPO, 10 SAC updates per env step, rollout length 1, 5,000 branches every 250
+  steps, 95 % model data per minibatch;
+- ``sac_same_g``: SAC with MBPO's ``gradient_steps=10`` and ``learning_starts=500`` (the
+  high update-to-data baseline);
+- ``sac_default``: SB3 SAC defaults (1 update per step, ``learning_starts=100``).
+
+Run:  python examples/benchmarks/mbpo_inverted_pendulum.py --seeds 0 1 2 --out runs/bench_ip
+Writes ``results.json`` under ``--out`` and prints a markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from mbpo_common import machine, markdown_table, run_variants, stamp
+
+G = "10"
+VARIANTS = {
+    "mbpo": [
+        "--algo", "mbpo", "--gradient-steps", G, "--learning-starts", "500",
+        "--rollout-schedule", "1", "--rollout-batch-size", "5000", "--model-train-freq", "250",
+        "--model-hidden", "200", "200", "200", "--model-max-epochs", "50",
+    ],
+    "sac_same_g": ["--algo", "sac", "--gradient-steps", G, "--learning-starts", "500"],
+    "sac_default": ["--algo", "sac"],
+}  # fmt: skip
+
+if __name__ == "__main__":
+    p = argparse.ArgumentParser()
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS))
+    p.add_argument("--out", default="runs/bench_mbpo_inverted_pendulum")
+    args = p.parse_args()
+    print(f"{stamp()} on {machine()}")
+    results = run_variants(
+        "InvertedPendulum-v5",
+        args.steps,
+        args.seeds,
+        {k: VARIANTS[k] for k in args.variants},
+        Path(args.out),
+        eval_freq=500,
+    )
+    print(markdown_table(results, args.steps, threshold=950))

@@ -2,6 +2,14 @@
 
 from torchrl_mbrl.models.dynamics import PROPAGATIONS, DynamicsModel, DynamicsPrediction
 from torchrl_mbrl.models.ensemble import EnsembleLinear, EnsemblePrediction, GaussianEnsemble
+from torchrl_mbrl.models.metrics import (
+    OpenLoopError,
+    calibration,
+    evaluate_dynamics,
+    gaussian_nll,
+    mixture_nll,
+    open_loop_error,
+)
 from torchrl_mbrl.models.training import EnsembleTrainer, FitReport
 
 __all__ = [
@@ -13,4 +21,10 @@ __all__ = [
     "EnsembleTrainer",
     "FitReport",
     "GaussianEnsemble",
+    "OpenLoopError",
+    "calibration",
+    "evaluate_dynamics",
+    "gaussian_nll",
+    "mixture_nll",
+    "open_loop_error",
 ]

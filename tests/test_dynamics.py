@@ -158,6 +158,18 @@ class TestPropagation:
         )[0, :3]
         torch.testing.assert_close(nxt.var(0), var_member, rtol=0.06, atol=1e-7)
 
+    def test_bf16_sampling_close_to_fp32(self) -> None:
+        model = _toy_model()
+        obs, act = torch.randn(300, 3), torch.rand(300, 1)
+        member = model.sample_members((300,))
+        full, _, _ = model.sample(obs, act, member, deterministic=True)
+        model.sample_dtype = torch.bfloat16
+        low, _, _ = model.sample(obs, act, member, deterministic=True)
+        assert low.dtype == torch.float32
+        err = (full - low).abs().max(0).values
+        assert (err < 0.05 * model.target_std).all(), (err, model.target_std)
+        assert (err > 0).any()  # really ran in bf16
+
     def test_same_generator_same_samples(self) -> None:
         model = _toy_model()
         obs, act = torch.randn(10, 4, 3), torch.rand(10, 4, 1)

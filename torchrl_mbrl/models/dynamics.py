@@ -99,6 +99,10 @@ class DynamicsModel(nn.Module):
         seed (int, optional): seeds the weights, the trainer and the sampling generator.
         trainer_kwargs (dict, optional): forwarded to :class:`EnsembleTrainer`.
         ensemble_kwargs (dict, optional): forwarded to :class:`GaussianEnsemble`.
+        sample_dtype (torch.dtype, optional): run :meth:`sample`'s ensemble calls under
+            ``torch.autocast`` in this dtype (e.g. ``torch.bfloat16``: about 1.5-2x faster on
+            CPUs with AVX512-BF16/AMX, errors ~1e-2 of a target's std); ``None`` keeps float32.
+            Training and :meth:`predict` stay in float32.
 
     Examples:
         >>> model = DynamicsModel(3, 1, num_members=3, num_elites=2, hidden_sizes=(32,), seed=0,
@@ -126,8 +130,14 @@ class DynamicsModel(nn.Module):
         seed: int | None = None,
         trainer_kwargs: dict[str, Any] | None = None,
         ensemble_kwargs: dict[str, Any] | None = None,
+        sample_dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
+        if sample_dtype not in (None, torch.float32, torch.bfloat16, torch.float16):
+            raise ValueError(
+                f"sample_dtype must be None, float32, bfloat16 or float16, got {sample_dtype}."
+            )
+        self.sample_dtype = None if sample_dtype == torch.float32 else sample_dtype
         if task is not None and (task.obs_dim != obs_dim or task.action_dim != action_dim):
             raise ValueError(
                 f"task {task.env_id} has obs_dim={task.obs_dim}, action_dim={task.action_dim} "
@@ -312,8 +322,8 @@ class DynamicsModel(nn.Module):
         padded[slot, pos] = x[order]
         members = None if present.numel() == num else present
         mean_p, log_var_p = self.ensemble(padded, members)
-        mean = torch.empty(member.numel(), self.out_features, device=x.device, dtype=x.dtype)
-        log_var = torch.empty_like(mean)
+        mean = torch.empty(member.numel(), self.out_features, device=x.device, dtype=mean_p.dtype)
+        log_var = torch.empty(mean.shape, device=x.device, dtype=log_var_p.dtype)
         mean[order] = mean_p[slot, pos]
         log_var[order] = log_var_p[slot, pos]
         return mean, log_var
@@ -366,16 +376,23 @@ class DynamicsModel(nn.Module):
                 f"member must have the leading shape of obs {tuple(batch)}, got "
                 f"{tuple(member.shape)}."
             )
-        if propagation == "expectation":
-            mean, _ = self.ensemble(x, self.elite_indices)
-            out = mean.mean(0)
-        else:
-            mean, log_var = self._grouped_forward(x, member.reshape(-1).to(x.device))
-            if deterministic or self.ensemble.deterministic:
-                out = mean
+        with torch.autocast(
+            x.device.type,
+            dtype=self.sample_dtype or torch.float32,
+            enabled=self.sample_dtype is not None,
+        ):
+            if propagation == "expectation":
+                mean, log_var = self.ensemble(x, self.elite_indices)
             else:
-                noise = torch.randn(mean.shape, generator=g, device=mean.device, dtype=mean.dtype)
-                out = mean + torch.exp(0.5 * log_var) * noise
+                mean, log_var = self._grouped_forward(x, member.reshape(-1).to(x.device))
+        mean, log_var = mean.float(), log_var.float()
+        if propagation == "expectation":
+            out = mean.mean(0)
+        elif deterministic or self.ensemble.deterministic:
+            out = mean
+        else:
+            noise = torch.randn(mean.shape, generator=g, device=mean.device, dtype=mean.dtype)
+            out = mean + torch.exp(0.5 * log_var) * noise
         out = out * self.target_std + self.target_mean
         next_obs = (flat_obs + out[:, : self.obs_dim]).reshape(obs.shape)
         reward = out[:, self.obs_dim].reshape(batch) if self.learn_reward else None

@@ -145,6 +145,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--real-ratio", type=float, default=None)
     p.add_argument("--num-members", type=int, default=None)
     p.add_argument("--num-elites", type=int, default=None)
+    p.add_argument(
+        "--rollout-disagreement-threshold",
+        type=float,
+        default=None,
+        help="EXTENSION (not original MBPO): also stop a branch where the ensemble's "
+        "epistemic/aleatoric variance ratio exceeds this",
+    )
     p.add_argument("--model-hidden", type=int, nargs="+", default=None, help="e.g. 200 200 200")
     p.add_argument("--model-max-epochs", type=int, default=None)
     p.add_argument("--net-arch", type=int, nargs="+", default=None, help="SAC actor/critic widths")
@@ -181,6 +188,7 @@ def make_agent(args: argparse.Namespace, env: Any, tensorboard_log: str | None =
         "real_ratio",
         "num_members",
         "num_elites",
+        "rollout_disagreement_threshold",
     ):
         if getattr(args, name) is not None:
             kwargs[name] = getattr(args, name)

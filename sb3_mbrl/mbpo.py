@@ -313,7 +313,10 @@ class MBPO(SAC):
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         """Refit the model and refresh the model pool when due, then run SAC's updates."""
         last = self._last_model_train_step
-        if last is None or self.num_timesteps - last >= self.model_train_freq:
+        due = last is None or self.num_timesteps - last >= self.model_train_freq
+        # the model needs a few rows to split off a holdout (learning_starts=0 reaches here
+        # after one step); until then SAC trains on real data only
+        if due and self.replay_buffer.size() * self.replay_buffer.n_envs >= 10:
             self.train_dynamics_model()
             self.generate_branches()
             self._last_model_train_step = self.num_timesteps

@@ -3,11 +3,15 @@
 Variants (same seeds, same env steps, same evaluation: 5 deterministic episodes every 500
 steps on a separately seeded env):
 
-- ``mbpo``: MBPO, 10 SAC updates per env step, rollout length 1, 5,000 branches every 250
+- ``mbpo``: MBPO, 10 SAC updates per env step ([64, 64] actor/critic), rollout length 1,
+  5,000 branches every 250
   steps, 95 % model data per minibatch;
-- ``sac_same_g``: SAC with MBPO's ``gradient_steps=10`` and ``learning_starts=500`` (the
-  high update-to-data baseline);
-- ``sac_default``: SB3 SAC defaults (1 update per step, ``learning_starts=100``).
+- ``sac_same_g``: SAC with MBPO's ``gradient_steps=10``, ``learning_starts=500`` and
+  [64, 64] nets (the high update-to-data baseline);
+- ``sac_default``: SB3 SAC defaults (1 update per step, ``learning_starts=100``);
+- ``mbpo_disagreement`` (only with ``--variants``): the off-by-default EXTENSION, not original
+  MBPO: 5-step branches that also stop where the ensemble's epistemic/aleatoric variance
+  ratio exceeds 1.
 
 Run:  python examples/benchmarks/mbpo_inverted_pendulum.py --seeds 0 1 2 --out runs/bench_ip
 Writes ``results.json`` under ``--out`` and prints a markdown table.
@@ -21,21 +25,33 @@ from pathlib import Path
 from mbpo_common import machine, markdown_table, run_variants, stamp
 
 G = "10"
+# MBPO and its same-update baseline share smaller actor/critic nets ([64, 64], SB3's default is
+# [256, 256]) so that 10 updates per env step fit a shared 2-core CPU; sac_default keeps
+# every SB3 default.
+NET = ["--net-arch", "64", "64"]
 VARIANTS = {
     "mbpo": [
         "--algo", "mbpo", "--gradient-steps", G, "--learning-starts", "500",
         "--rollout-schedule", "1", "--rollout-batch-size", "5000", "--model-train-freq", "250",
-        "--model-hidden", "200", "200", "200", "--model-max-epochs", "50",
+        "--model-hidden", "200", "200", "200", "--model-max-epochs", "50", *NET,
     ],
-    "sac_same_g": ["--algo", "sac", "--gradient-steps", G, "--learning-starts", "500"],
+    "sac_same_g": ["--algo", "sac", "--gradient-steps", G, "--learning-starts", "500", *NET],
     "sac_default": ["--algo", "sac"],
+    # EXTENSION, not original MBPO: 5-step branches cut where the ensemble disagrees
+    "mbpo_disagreement": [
+        "--algo", "mbpo", "--gradient-steps", G, "--learning-starts", "500",
+        "--rollout-schedule", "5", "--rollout-batch-size", "5000", "--model-train-freq", "250",
+        "--model-hidden", "200", "200", "200", "--model-max-epochs", "50",
+        "--rollout-disagreement-threshold", "1.0", *NET,
+    ],
 }  # fmt: skip
+DEFAULT_VARIANTS = ["mbpo", "sac_same_g", "sac_default"]
 
 if __name__ == "__main__":
     p = argparse.ArgumentParser()
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--steps", type=int, default=3000)
-    p.add_argument("--variants", nargs="+", default=list(VARIANTS))
+    p.add_argument("--variants", nargs="+", default=DEFAULT_VARIANTS, choices=list(VARIANTS))
     p.add_argument("--out", default="runs/bench_mbpo_inverted_pendulum")
     args = p.parse_args()
     print(f"{stamp()} on {machine()}")

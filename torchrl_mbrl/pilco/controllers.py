@@ -11,7 +11,9 @@ unbounded pre-action ``u~`` (``center + e * sin(u~)`` or PILCO's smoother
 
 from __future__ import annotations
 
+import contextlib
 import math  # noqa: F401 - used by the doctests
+from collections.abc import Iterator
 
 import torch
 from torch import Tensor, nn
@@ -290,6 +292,20 @@ class RBFController(_Controller):
         self.log_lengthscales = nn.Parameter(torch.log(ell).clone().to(device))
         self.noise_var = float(noise_var)
         self.num_basis = int(num_basis)
+        self._beta_cache: Tensor | None = None
+
+    @contextlib.contextmanager
+    def cached_weights(self) -> Iterator[None]:
+        """Compute the weights ``beta`` once for every call inside the block.
+
+        A PILCO rollout calls the controller at every step with the same parameters; this
+        saves one ``N x N`` Cholesky per step (and its backward). Gradients still flow.
+        """
+        self._beta_cache = self._beta()
+        try:
+            yield
+        finally:
+            self._beta_cache = None
 
     @property
     def lengthscales(self) -> Tensor:
@@ -297,6 +313,8 @@ class RBFController(_Controller):
         return self.log_lengthscales.exp()
 
     def _beta(self) -> Tensor:
+        if self._beta_cache is not None:
+            return self._beta_cache
         ell = self.lengthscales
         ones = torch.ones(self.action_dim, dtype=ell.dtype, device=ell.device)
         k = se_kernel(self.pseudo_inputs, self.pseudo_inputs, ell, ones)  # [A, N, N]

@@ -165,6 +165,7 @@ def propagate(
     controller: MomentMatcher,
     dynamics: MomentMatcher,
     angle_dims: Sequence[int] = (),
+    augmented: tuple[Tensor, Tensor] | None = None,
 ) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
     """One PILCO step: ``x_t ~ N(mean, cov)`` -> ``u_t = pi(z_t)`` -> ``x_{t+1} = x_t + Delta``.
 
@@ -183,6 +184,8 @@ def propagate(
         dynamics: ``.moment_match(mean [P + A], cov) -> (mean_delta [D], cov_delta [D, D],
             Cov[q, Delta] [P + A, D])`` (e.g. :class:`~torchrl_mbrl.pilco.GPDynamics`).
         angle_dims (sequence of int): angle indices of the state.
+        augmented (tuple, optional): ``augment_angles(mean, cov, angle_dims)[:2]`` if the
+            caller has it already (e.g. from the previous step's cost).
 
     Returns:
         ``(next_mean [D], next_cov [D, D], info)`` with ``info`` holding ``"action_mean"``
@@ -207,7 +210,10 @@ def propagate(
             f"propagate expects one Gaussian: mean [D] and cov [D, D]; got {tuple(mean.shape)} "
             f"and {tuple(cov.shape)}."
         )
-    mean_z, cov_z, _ = augment_angles(mean, cov, angle_dims)
+    if augmented is None:
+        mean_z, cov_z, _ = augment_angles(mean, cov, angle_dims)
+    else:
+        mean_z, cov_z = augmented
     p_idx = augmented_input_indices(d, angle_dims)
     mean_p, cov_p = mean_z[p_idx], cov_z[p_idx][:, p_idx]
     mean_u, cov_u, cov_pu = controller.moment_match(mean_p, cov_p)

@@ -326,9 +326,6 @@ class MBPO(SAC):
     def _unscale_action(self, scaled: th.Tensor) -> th.Tensor:
         return self._action_low + 0.5 * (scaled + 1.0) * (self._action_high - self._action_low)
 
-    def _scale_action(self, action: th.Tensor) -> th.Tensor:
-        return 2.0 * (action - self._action_low) / (self._action_high - self._action_low) - 1.0
-
     def train_dynamics_model(self) -> Any:
         """
         Fit :attr:`dynamics_model` on every real transition in the replay buffer.

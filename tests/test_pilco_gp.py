@@ -9,7 +9,7 @@ from torchrl_mbrl.pilco.gp import GPDynamics, GPNumericalError
 from torchrl_mbrl.pilco.moments import se_kernel, se_moment_match
 
 DT = torch.float64
-NUM_MC = 200_000
+NUM_MC = 100_000
 
 
 def _data(n: int, seed: int, noise: float = 0.05) -> tuple[torch.Tensor, torch.Tensor]:
@@ -155,10 +155,12 @@ class TestMomentMatching:
         # Noisy data and a wide input spread, so that model uncertainty matters (checked below).
         if sparse:
             X, Y = _data(100, seed=6, noise=0.2)
-            gp = GPDynamics(max_inducing=25, sparse_fit_iters=30, device=device, seed=0)
+            gp = GPDynamics(
+                max_inducing=25, fit_iters=30, sparse_fit_iters=30, device=device, seed=0
+            )
         else:
             X, Y = _data(50, seed=6, noise=0.2)
-            gp = GPDynamics(device=device, seed=0)
+            gp = GPDynamics(fit_iters=30, device=device, seed=0)
         gp.fit(X, Y)
         assert gp.last_report.sparse == sparse
         mean, cov = _input_gaussian(device)
@@ -177,7 +179,7 @@ class TestMomentMatching:
         """A state-action covariance with the action a linear function of the state is
         singular; moment matching must not invert it."""
         X, Y = _data(60, seed=8)
-        gp = GPDynamics(seed=0).fit(X, Y)
+        gp = GPDynamics(seed=0, fit_iters=30).fit(X, Y)
         J = torch.tensor([[1.0, 0.0], [0.0, 1.0], [0.5, -0.7]], dtype=DT)
         cov2 = torch.tensor([[0.3, 0.1], [0.1, 0.2]], dtype=DT)
         cov = J @ cov2 @ J.T

@@ -355,7 +355,25 @@ def render(meta: dict, results: list[dict], args: argparse.Namespace) -> str:
             f"{r['accuracy']['xcov']:.4f}; ours conditioned on torchrl's hyperparameters "
             f"reproduces torchrl's moments to {r['twin_max_abs_diff']:.1e} (max abs)."
         )
-    lines.append("")
+    lines += [
+        "",
+        "Notes:",
+        "",
+        "- torchrl's error is given against two references. 'own GP': the GP its moment",
+        "  matching assumes (its cached length scales, signal and noise variances, zero mean,",
+        "  raw targets). 'botorch posterior': the model `fit` actually trained. botorch's",
+        "  `SingleTaskGP` standardises the targets by default (and adds a constant mean), so",
+        "  the cached hyperparameters are in standardised units while the moment matching",
+        "  applies them to raw increments: where the two references disagree, torchrl's",
+        "  moments describe a different GP from the one it fitted.",
+        "- GPDynamics full GP, and FITC at n > 300 (its default switch), fitted by this",
+        "  project's code; 'ours conditioned on torchrl's hyperparameters' checks that both",
+        "  implementations compute the same moments for the same GP.",
+        "- MM step: one moment-matching call (no autograd). Grad step: the same call with",
+        "  autograd on, plus backward of a scalar of the next-state mean and covariance to",
+        "  the input mean and covariance (what a policy-optimisation step does per time step).",
+        "",
+    ]
     return "\n".join(lines)
 
 

@@ -129,6 +129,23 @@ class GPDynamics(nn.Module):
         device (torch.device | str, optional): where every tensor lives (default CPU).
         seed (int, optional): seeds the subset and pseudo-input draws.
 
+    Attributes (after :meth:`fit`):
+        lengthscales (Tensor): `[E, D]` ARD length scales (not squared).
+        signal_var (Tensor): `[E]` signal variances ``sf^2``.
+        noise_var (Tensor): `[E]` noise variances ``sn^2``.
+        inputs (Tensor): `[n, D]` training inputs (full GP) or `[E, M, D]` pseudo-inputs (FITC).
+        beta (Tensor): `[E, n]` (or `[E, M]`) weights of the posterior mean
+            ``mean_a(x) = k_a(x, inputs)^T beta[a]``.
+        iK (Tensor): `[E, n, n]` (or `[E, M, M]`) so that the latent variance is
+            ``sf^2_a - k_a(x)^T iK[a] k_a(x)``: ``(K + sn^2 I)^-1`` for a full GP,
+            ``Kuu^-1 - (Kuu + Kuf Lam^-1 Kfu)^-1`` for FITC.
+        inducing (Tensor | None): `[E, M, D]` FITC pseudo-inputs, ``None`` for a full GP.
+        jitter (float): jitter (relative to ``sf^2``) the final factorisation needed.
+        last_report (GPFitReport): what the last fit did.
+
+        ``se_moment_match(gp.inputs, gp.beta, gp.lengthscales, gp.signal_var, m, S, gp.iK)``
+        is exactly :meth:`moment_match`.
+
     Examples:
         >>> X = torch.randn(50, 3, dtype=torch.float64)
         >>> Y = torch.stack([torch.sin(X[:, 0]), X[:, 1] * X[:, 2]], -1)

@@ -57,6 +57,94 @@ def _chol_prod_diag(chol: Tensor) -> Tensor:
     return torch.diagonal(chol, dim1=-2, dim2=-1).prod(-1)
 
 
+# Rows of Q handled per block: a [P, block, n] slab of ~4 MB stays in cache, so the
+# exponent, exp and products never stream the full [P, n, n] tensor through memory.
+_BLOCK_BYTES = 4 * 2**20
+
+
+class _PairMoments(torch.autograd.Function):
+    """``Ebb[p] = beta_a[p]^T Q[p] beta_b[p]`` and ``tr[a] = sum(iK[a] * Q[a])`` for
+    ``Q[p] = exp(left[p] @ right[p]^T)``, without storing ``Q``.
+
+    The first ``E = iK.shape[0]`` pairs are the diagonal ones. Q is built in row blocks in the
+    forward pass and rebuilt in the backward pass; the gradient needs only the products
+    ``G = Q * (g_p beta_a beta_b^T + h_a iK)``, ``G @ right`` and ``G^T @ left``.
+    """
+
+    @staticmethod
+    def forward(
+        ctx: torch.autograd.function.FunctionCtx,
+        left: Tensor,
+        right: Tensor,
+        beta_a: Tensor,
+        beta_b: Tensor,
+        iK: Tensor | None,
+    ) -> tuple[Tensor, Tensor]:
+        P, n, _ = left.shape
+        E = 0 if iK is None else iK.shape[0]
+        block = max(8, _BLOCK_BYTES // max(1, P * n * left.element_size()))
+        # Layouts chosen for speed: batched matmuls with a long contiguous inner dimension
+        # (row-vector times block) run several times faster here than block times column.
+        right_t = right.transpose(-1, -2).contiguous()  # [P, K, n]
+        Ebb = left.new_zeros(P)
+        trace = left.new_zeros(E)
+        for r in range(0, n, block):
+            sl = slice(r, r + block)
+            Qb = torch.exp_(left[:, sl] @ right_t)  # [P, B, n]
+            Ebb += ((beta_a[:, None, sl] @ Qb).squeeze(-2) * beta_b).sum(-1)
+            if E:
+                trace += (iK[:, sl] * Qb[:E]).sum((-1, -2))
+        ctx.block = block
+        ctx.save_for_backward(left, right, beta_a, beta_b, iK)
+        return Ebb, trace
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(
+        ctx: torch.autograd.function.FunctionCtx, g_ebb: Tensor, g_trace: Tensor
+    ) -> tuple[Tensor | None, ...]:
+        left, right, beta_a, beta_b, iK = ctx.saved_tensors
+        n = left.shape[1]
+        E = 0 if iK is None else iK.shape[0]
+        need_left, need_right, need_ba, need_bb, need_ik = ctx.needs_input_grad
+        right_t = right.transpose(-1, -2).contiguous()  # [P, K, n]
+        grad_left = torch.empty_like(left) if need_left else None
+        grad_right_t = torch.zeros_like(right_t) if need_right else None
+        grad_ba = torch.empty_like(beta_a) if need_ba else None
+        grad_bb = torch.zeros_like(beta_b) if need_bb else None
+        grad_ik = torch.empty_like(iK) if (need_ik and E) else None
+        # G = diag(g beta_a) Q diag(beta_b) is never formed: G @ right = diag(g beta_a) Q
+        # (beta_b * right) and G^T @ left = diag(beta_b) Q^T (g beta_a * left).
+        ga = g_ebb[:, None] * beta_a  # [P, n]
+        right_bt = right_t * beta_b[:, None, :]  # [P, K, n]
+        left_at = (left * ga[:, :, None]).transpose(-1, -2).contiguous()  # [P, K, n]
+        left_t = left.transpose(-1, -2).contiguous()
+        gt = g_trace[:, None, None]
+        for r in range(0, n, ctx.block):
+            sl = slice(r, r + ctx.block)
+            Qb = torch.exp_(left[:, sl] @ right_t)  # [P, B, n]
+            if need_ba:
+                grad_ba[:, sl] = g_ebb[:, None] * (Qb * beta_b[:, None, :]).sum(-1)
+            if need_bb:
+                grad_bb += (ga[:, None, sl] @ Qb).squeeze(-2)
+            if need_left:
+                grad_left[:, sl] = ga[:, sl, None] * (right_bt @ Qb.transpose(-1, -2)).transpose(
+                    -1, -2
+                )
+            if need_right:
+                grad_right_t += (left_at[:, :, sl] @ Qb) * beta_b[:, None, :]
+            if E:
+                H = iK[:, sl] * Qb[:E]  # [E, B, n]
+                if grad_ik is not None:
+                    grad_ik[:, sl] = gt * Qb[:E]
+                if need_left:
+                    grad_left[:E, sl] += gt * (right_t[:E] @ H.transpose(-1, -2)).transpose(-1, -2)
+                if need_right:
+                    grad_right_t[:E] += gt * (left_t[:E, :, sl] @ H)
+        grad_right = None if grad_right_t is None else grad_right_t.transpose(-1, -2)
+        return grad_left, grad_right, grad_ba, grad_bb, grad_ik
+
+
 def se_moment_match(
     inputs: Tensor,
     beta: Tensor,
@@ -165,22 +253,14 @@ def se_moment_match(
     ones = torch.ones_like(ra)[:, :, None]
     left = torch.cat([iaT, ra[:, :, None], ones], -1)  # [P, n, D + 2]
     right = torch.cat([iib, ones, rb[:, :, None]], -1)
-    # Diagonal and off-diagonal pairs as two tensors: slicing one big Q would cost a full
-    # zero-filled [P, n, n] gradient in the backward pass.
-    Qd = torch.exp(left[:E] @ right[:E].transpose(-1, -2))  # Q_aa  [E, n, n]
-    Ebb = (beta[:, None, :] @ (Qd @ beta[:, :, None])).reshape(-1)  # E[f_a^2]  [E]
-    if E > 1:
-        Qo = torch.exp(left[E:] @ right[E:].transpose(-1, -2))  # Q_ab, a < b  [P - E, n, n]
-        Ebb_off = (beta[ia_off, None, :] @ (Qo @ beta[ib_off, :, None])).reshape(-1)
-        Ebb = torch.cat([Ebb, Ebb_off])
+    if iK is not None and iK.shape != (E, n, n):
+        raise ValueError(f"iK must be [E, n, n] = {(E, n, n)}, got {tuple(iK.shape)}")
+    Ebb, trace_iKQ = _PairMoments.apply(left, right, beta[ia], beta[ib], iK)  # [P], [E]
 
     S = torch.zeros(E, E, dtype=Ebb.dtype, device=Ebb.device).index_put((ia, ib), Ebb)
     S = S + S.transpose(0, 1) - torch.diag(torch.diagonal(S))
     S = S - M[:, None] * M[None, :]
     if iK is not None:
-        if iK.shape != (E, n, n):
-            raise ValueError(f"iK must be [E, n, n] = {(E, n, n)}, got {tuple(iK.shape)}")
-        exp_latent_var = signal_var - (iK * Qd).sum((-1, -2))
-        S = S + torch.diag(exp_latent_var)
+        S = S + torch.diag(signal_var - trace_iKQ)  # E_x[latent variance] on the diagonal
     S = 0.5 * (S + S.transpose(0, 1))
     return M, S, C

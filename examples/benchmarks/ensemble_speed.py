@@ -66,19 +66,6 @@ def _cpu_flags() -> str:
         return "unknown"
 
 
-def timeit(fn: Callable[[], object], repeats: int, inner: int) -> float:
-    """Median seconds per call over ``repeats`` timings of ``inner`` calls (after warmup)."""
-    for _ in range(2):
-        fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        for _ in range(inner):
-            fn()
-        times.append((time.perf_counter() - start) / inner)
-    return statistics.median(times)
-
-
 def linear_macs(model: GaussianEnsemble) -> int:
     """Multiply-adds per row per member of the trainable layers (prior excluded)."""
     return sum(layer.in_features * layer.out_features for layer in model.layers)
@@ -146,16 +133,9 @@ def main(argv: list[str] | None = None) -> int:
     ).eval()
     macs = linear_macs(model)
     layouts = {"ts": args.rows // E, "all": args.rows}
-    rows: list[tuple[str, str, str, float, float]] = []  # layout, what, dtype, ms, gflops
-
-    def record(layout: str, what: str, dtype: str, seconds: float, flops: float) -> None:
-        rows.append((layout, what, dtype, seconds * 1e3, flops / seconds / 1e9))
-        print(
-            f"{layout:5s} {what:28s} {dtype:12s} {seconds * 1e3:9.2f} ms "
-            f"{flops / seconds / 1e9:8.1f} GFLOP/s",
-            flush=True,
-        )
-
+    # (layout, what, dtype, fn, flops); timed in interleaved rounds so that a change in the
+    # machine's load hits every variant alike.
+    items: list[tuple[str, str, str, Callable[[], object], float]] = []
     weights = [(layer.weight.detach(), layer.bias.detach()) for layer in model.layers]
     for layout, n in layouts.items():
         x = torch.randn(E, n, args.in_features)
@@ -166,85 +146,110 @@ def main(argv: list[str] | None = None) -> int:
         sq_a, sq_b = torch.randn(side, side), torch.randn(side, side)
         for name, dtype in (("fp32", None), ("bf16", torch.bfloat16)):
             lp = dtype or torch.float32
-            t = timeit(
-                partial(_dense, [a.to(lp) for a in dense_in], [w.to(lp) for w in dense_ws]),
-                args.repeats,
-                args.inner,
+            tag = name + (" autocast" if dtype else "")
+            dense = partial(_dense, [a.to(lp) for a in dense_in], [w.to(lp) for w in dense_ws])
+            items.append((layout, "dense mm (same shapes)", name, dense, flops))
+            items.append(
+                (
+                    layout,
+                    "square mm (same FLOPs)",
+                    name,
+                    partial(torch.mm, sq_a.to(lp), sq_b.to(lp)),
+                    2.0 * side**3,
+                )
             )
-            record(layout, "dense mm (same shapes)", name, t, flops)
-            t = timeit(partial(torch.mm, sq_a.to(lp), sq_b.to(lp)), args.repeats, args.inner)
-            record(layout, "square mm (same FLOPs)", name, t, 2.0 * side**3)
-            t = timeit(partial(_forward, model, x, dtype), args.repeats, args.inner)
-            record(
-                layout, "batched ensemble forward", name + (" autocast" if dtype else ""), t, flops
+            items.append(
+                (layout, "batched ensemble forward", tag, partial(_forward, model, x, dtype), flops)
             )
             if dtype is not None:
                 # Weights stored in bf16: no per-call weight casts.
-                t = timeit(
-                    partial(_forward, copy.deepcopy(model).to(dtype), x.to(dtype), None),
-                    args.repeats,
-                    args.inner,
+                items.append(
+                    (
+                        layout,
+                        "batched ensemble forward",
+                        "bf16 weights",
+                        partial(_forward, copy.deepcopy(model).to(dtype), x.to(dtype), None),
+                        flops,
+                    )
                 )
-                record(layout, "batched ensemble forward", "bf16 weights", t, flops)
-            t = timeit(partial(_loop, weights, x, dtype), args.repeats, args.inner)
-            record(
-                layout, "loop over members forward", name + (" autocast" if dtype else ""), t, flops
+            items.append(
+                (layout, "loop over members forward", tag, partial(_loop, weights, x, dtype), flops)
             )
 
     # Training step at the trainer's minibatch size and at the planning size.
     for layout, n in (("train", args.train_rows), ("ts", args.rows // E)):
-        train_model = GaussianEnsemble(
-            args.in_features, args.out_features, E, (args.hidden,) * args.layers, seed=0
-        )
-        trainer = EnsembleTrainer(train_model, seed=0)
-        x = torch.randn(E, n, args.in_features)
-        y = torch.randn(E, n, args.out_features)
         for name, dtype in (("fp32", None), ("bf16 autocast", torch.bfloat16)):
-            t = timeit(partial(_train_step, trainer, x, y, dtype), args.repeats, args.inner)
-            record(layout, "batched train step", name, t, 3 * 2.0 * macs * E * n)
+            train_model = GaussianEnsemble(
+                args.in_features, args.out_features, E, (args.hidden,) * args.layers, seed=0
+            )
+            trainer = EnsembleTrainer(train_model, seed=0)
+            x = torch.randn(E, n, args.in_features)
+            y = torch.randn(E, n, args.out_features)
+            items.append(
+                (
+                    layout,
+                    "batched train step",
+                    name,
+                    partial(_train_step, trainer, x, y, dtype),
+                    3 * 2.0 * macs * E * n,
+                )
+            )
 
     compile_note = "not run (pass --compile)"
     if args.compile:
-        n = layouts["ts"]
-        x = torch.randn(E, n, args.in_features)
-        flops = 2.0 * macs * E * n
+        x = torch.randn(E, layouts["ts"], args.in_features)
         try:
             compiled = torch.compile(model, dynamic=False)
             start = time.perf_counter()
-            with torch.no_grad():
-                compiled(x)
+            _forward(compiled, x, None)
+            _forward(compiled, x, torch.bfloat16)
             compile_s = time.perf_counter() - start
-
-            def run_compiled() -> None:
-                with torch.no_grad():
-                    compiled(x)
-
-            record(
-                "ts",
-                "compiled forward",
-                "fp32",
-                timeit(run_compiled, args.repeats, args.inner),
-                flops,
+            flops = 2.0 * macs * x.shape[0] * x.shape[1]
+            items.append(
+                ("ts", "compiled forward", "fp32", partial(_forward, compiled, x, None), flops)
             )
-
-            def run_compiled_bf16() -> None:
-                with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
-                    compiled(x)
-
-            start = time.perf_counter()
-            run_compiled_bf16()
-            compile_s += time.perf_counter() - start
-            record(
-                "ts",
-                "compiled forward",
-                "bf16",
-                timeit(run_compiled_bf16, args.repeats, args.inner),
-                flops,
+            items.append(
+                (
+                    "ts",
+                    "compiled forward",
+                    "bf16 autocast",
+                    partial(_forward, compiled, x, torch.bfloat16),
+                    flops,
+                )
             )
-            compile_note = f"compiled (first calls incl. compilation: {compile_s:.0f} s)"
+            compile_note = (
+                f"compiled with inductor (first calls incl. compilation: {compile_s:.0f} s)"
+            )
         except Exception as err:  # report, do not crash the benchmark
             compile_note = f"failed: {type(err).__name__}: {str(err).splitlines()[0][:200]}"
-        print("torch.compile:", compile_note)
+    print("torch.compile:", compile_note, flush=True)
+
+    for _, _, _, fn, _ in items:  # warmup
+        fn()
+        fn()
+    times: list[list[float]] = [[] for _ in items]
+    for r in range(args.repeats):
+        for i, (_, _, _, fn, _) in enumerate(items):
+            start = time.perf_counter()
+            for _ in range(args.inner):
+                fn()
+            times[i].append((time.perf_counter() - start) / args.inner)
+        print(f"round {r + 1}/{args.repeats} done", flush=True)
+    rows: list[tuple[str, str, str, float, float]] = []  # layout, what, dtype, ms, gflops
+    for (layout, what, dtype, _, flops), ts in zip(items, times):
+        sec = statistics.median(ts)
+        rows.append((layout, what, dtype, sec * 1e3, flops / sec / 1e9))
+        print(
+            f"{layout:5s} {what:28s} {dtype:13s} {sec * 1e3:9.2f} ms "
+            f"{flops / sec / 1e9:8.1f} GFLOP/s"
+        )
+    dense_rate = {(r[0], r[2]): r[4] for r in rows if r[1] == "dense mm (same shapes)"}
+    ratios = []
+    for layout, what, dtype, _, rate in rows:
+        ref = dense_rate.get((layout, dtype.split()[0]))
+        if ref and what != "dense mm (same shapes)" and "train" not in what:
+            ratios.append(f"{layout} {what} {dtype}: {100 * rate / ref:.0f} % of dense")
+    print("\n".join(ratios))
 
     if args.output:
         load = os.getloadavg()
@@ -269,6 +274,8 @@ def main(argv: list[str] | None = None) -> int:
             "| --- | --- | --- | ---: | ---: |",
         ]
         lines += [f"| {a} | {b} | {c} | {d:.2f} | {e:.1f} |" for a, b, c, d, e in rows]
+        lines += ["", "Rate relative to the dense matmul of the same shapes and dtype:", ""]
+        lines += [f"- {r}" for r in ratios]
         with open(args.output, "w") as f:
             f.write("\n".join(lines) + "\n")
         print("wrote", args.output)

@@ -225,6 +225,12 @@ class GaussianEnsemble(nn.Module):
             + [EnsembleLinear(num_members, sizes[-1], head_out, generator=generator, **factory)]
         )
         self.activation = activation()
+        # Without autograd the activation can overwrite the GEMM output: one allocation and
+        # one memory pass less per layer (activations without `inplace` fall back).
+        try:
+            self._inplace_activation: nn.Module = activation(inplace=True)
+        except TypeError:
+            self._inplace_activation = self.activation
         num_layers = len(self.layers)
         if weight_decay is None:
             weight_decay = _default_weight_decay(num_layers)
@@ -329,16 +335,17 @@ class GaussianEnsemble(nn.Module):
         layers: list[tuple[Tensor, Tensor]],
         prior: list[tuple[Tensor, Tensor]] | None,
     ) -> tuple[Tensor, Tensor]:
+        act = self.activation if torch.is_grad_enabled() else self._inplace_activation
         h = x
         for weight, bias in layers[:-1]:
-            h = self.activation(torch.baddbmm(bias, h, weight))
+            h = act(torch.baddbmm(bias, h, weight))
         weight, bias = layers[-1]
         out = torch.baddbmm(bias, h, weight)
         mean = out[..., : self.out_features]
         if prior is not None:
             p = x
             for weight, bias in prior[:-1]:
-                p = self.activation(torch.baddbmm(bias, p, weight))
+                p = act(torch.baddbmm(bias, p, weight))
             weight, bias = prior[-1]
             mean = mean + self.prior_scale * torch.baddbmm(bias, p, weight)
         if self.deterministic:

@@ -109,6 +109,8 @@ class TestModelEnv:
         # Same noise draws: the out-of-bounds action acts exactly as the bound.
         torch.testing.assert_close(nxt, nxt_one)
         torch.testing.assert_close(rew, task.reward(obs, torch.ones_like(big), nxt))
+        _, _, _, redrawn = env.step_tensors(obs, big, member, propagation="ts1")
+        assert not torch.equal(redrawn, member)
         done = torch.ones(5, 7, dtype=torch.bool, device=device)
         frozen, rew0, term0, _ = env.step_tensors(obs, big, member, done)
         assert torch.equal(frozen, obs) and (rew0 == 0).all() and term0.all()

@@ -127,7 +127,13 @@ class ModelEnv(ModelBasedEnvBase):
 
     # ------------------------------------------------------------------------------------
     def step_tensors(
-        self, obs: Tensor, action: Tensor, member: Tensor, done: Tensor | None = None
+        self,
+        obs: Tensor,
+        action: Tensor,
+        member: Tensor,
+        done: Tensor | None = None,
+        *,
+        propagation: str | None = None,
     ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """One imagined step without tensordicts (the planner's hot loop).
 
@@ -136,14 +142,18 @@ class ModelEnv(ModelBasedEnvBase):
             action (Tensor): `[..., a]` (clamped to the action bounds).
             member (Tensor): long `[...]`.
             done (Tensor, optional): bool `[...]`, rows already terminated.
+            propagation (str, optional): overrides the env's ``propagation`` for this call.
 
         Returns:
             ``(next_obs [..., o], reward [...], terminated bool [...], member [...])``; the
             reward comes from ``task.reward``, terminated rows keep ``obs`` and get reward 0.
         """
         action = torch.maximum(torch.minimum(action, self.action_high), self.action_low)
+        propagation = self.propagation if propagation is None else propagation
+        if propagation not in _PROPAGATIONS:
+            raise ValueError(f"propagation must be one of {_PROPAGATIONS}, got {propagation!r}.")
         next_obs, _, member = self.dynamics_model.sample(
-            obs, action, member, propagation=self.propagation, generator=self._gen
+            obs, action, member, propagation=propagation, generator=self._gen
         )
         reward = self.task.reward(obs, action, next_obs)
         terminated = self.task.termination(obs, action, next_obs)

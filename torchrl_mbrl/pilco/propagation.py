@@ -146,17 +146,21 @@ def solve_psd(cov: Tensor, rhs: Tensor, rel_jitter: float = 1e-9) -> Tensor:
     """``cov^-1 rhs`` for a (possibly near-singular) covariance, with a tiny relative jitter.
 
     The augmented covariances are close to singular when an angle is nearly certain (its
-    ``sin`` and ``cos`` then vary together) or an action saturates; the jitter (``rel_jitter``
-    times the mean variance) keeps the solve finite and smooth for autograd.
+    ``sin`` and ``cos`` then vary together) or an action saturates, and their variances span
+    many orders of magnitude (a tiny ``cos`` variance next to a large velocity variance).
+    The solve therefore runs on the correlation matrix ``D^-1/2 cov D^-1/2`` with the jitter
+    ``rel_jitter`` on its unit diagonal: finite, smooth for autograd, and scale-free.
     """
     n = cov.shape[-1]
-    scale = torch.diagonal(cov, dim1=-2, dim2=-1).mean(-1).clamp_min(torch.finfo(cov.dtype).tiny)
+    std = torch.diagonal(cov, dim1=-2, dim2=-1).clamp_min(torch.finfo(cov.dtype).tiny).sqrt()
+    corr = cov / (std[:, None] * std[None, :])
     eye = torch.eye(n, dtype=cov.dtype, device=cov.device)
-    chol, info = torch.linalg.cholesky_ex(cov + rel_jitter * scale * eye)
+    scaled_rhs = rhs / std[:, None]
+    chol, info = torch.linalg.cholesky_ex(corr + rel_jitter * eye)
     if int(info) != 0:
-        # Not PD even with the jitter (e.g. rounding made it indefinite): a general solve.
-        return torch.linalg.solve(cov + 1e-6 * scale * eye, rhs)
-    return torch.cholesky_solve(rhs, chol)
+        # Not PD even with the jitter (rounding made it indefinite): a general solve.
+        return torch.linalg.solve(corr + 1e-6 * eye, scaled_rhs) / std[:, None]
+    return torch.cholesky_solve(scaled_rhs, chol) / std[:, None]
 
 
 def propagate(

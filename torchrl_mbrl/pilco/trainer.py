@@ -322,7 +322,32 @@ class PILCO:
         return self.predict_trajectory()[2].sum()
 
     def _optimise_once(self) -> float:
+        """One optimisation run; returns the lowest ``J`` it evaluated, with those parameters.
+
+        L-BFGS's line search can step into parameters whose propagation fails numerically
+        (a covariance that lost definiteness); the run then stops there and falls back to
+        the best parameters it had evaluated.
+        """
         params = [p for p in self.controller.parameters() if p.requires_grad]
+        best: list[Any] = [math.inf, copy.deepcopy(self.controller.state_dict())]
+
+        def track(loss: Tensor) -> None:
+            if float(loss) < best[0]:
+                best[0], best[1] = float(loss), copy.deepcopy(self.controller.state_dict())
+
+        try:
+            self._run_optimizer(params, track)
+        except (FloatingPointError, RuntimeError):  # LinAlgError is a RuntimeError
+            pass
+        self.controller.load_state_dict(best[1])
+        try:
+            with torch.no_grad():
+                value = float(self.expected_cost())
+        except RuntimeError:
+            value = math.inf
+        return min(value, best[0]) if math.isfinite(value) else value
+
+    def _run_optimizer(self, params: list[Tensor], track: Any) -> None:
         if self.optimizer == "lbfgs":
             opt = torch.optim.LBFGS(
                 params, lr=1.0, max_iter=self.opt_iters, line_search_fn="strong_wolfe",
@@ -333,10 +358,8 @@ class PILCO:
                 opt.zero_grad()
                 loss = self.expected_cost()
                 if not torch.isfinite(loss):
-                    raise FloatingPointError(
-                        "PILCO's expected cost became NaN/inf during policy search; lower "
-                        "opt_iters, use optimizer='adam', or raise the GP's noise_floor."
-                    )
+                    raise FloatingPointError("PILCO's expected cost became NaN/inf")
+                track(loss)
                 loss.backward()
                 return loss
 
@@ -346,17 +369,21 @@ class PILCO:
             for _ in range(self.opt_iters):
                 opt.zero_grad()
                 loss = self.expected_cost()
+                if not torch.isfinite(loss):
+                    raise FloatingPointError("PILCO's expected cost became NaN/inf")
+                track(loss)
                 loss.backward()
                 opt.step()
-        with torch.no_grad():
-            return float(self.expected_cost())
 
     def optimise_policy(self) -> dict[str, float]:
         """Minimise ``J`` over the controller's parameters (with optional restarts)."""
         start = time.perf_counter()
         best_state = copy.deepcopy(self.controller.state_dict())
-        with torch.no_grad():
-            best = float(self.expected_cost())
+        try:
+            with torch.no_grad():
+                best = float(self.expected_cost())
+        except RuntimeError:  # the previous policy's propagation fails under the new GP
+            best = math.inf
         initial = best
         gen = torch.Generator().manual_seed(
             (0 if self.seed is None else int(self.seed)) * 1000 + self.trial
@@ -368,13 +395,16 @@ class PILCO:
                     for p in self.controller.parameters():
                         noise = torch.randn(p.shape, generator=gen, dtype=p.dtype)
                         p.add_(0.1 * noise.to(p.device) * (p.abs().mean() + 1e-3))
-            try:
-                value = self._optimise_once()
-            except (FloatingPointError, torch.linalg.LinAlgError, RuntimeError):
-                value = math.inf  # this attempt diverged; keep the best so far
+            value = self._optimise_once()
             if value < best:
                 best, best_state = value, copy.deepcopy(self.controller.state_dict())
         self.controller.load_state_dict(best_state)
+        if not math.isfinite(best):
+            raise FloatingPointError(
+                "PILCO's policy search found no parameters with a finite expected cost: the "
+                "moment propagation fails numerically. Raise the GP's noise_floor "
+                "(gp_kwargs={'noise_floor': 1e-4}) or shorten the horizon."
+            )
         return {"initial_cost": initial, "opt_seconds": time.perf_counter() - start}
 
     def _gp_test(self, x: np.ndarray, y: np.ndarray) -> dict[str, float]:

@@ -222,6 +222,24 @@ class TestDynamicsModel:
         s2 = fresh.sample(obs, act, propagation="ts1", generator=g2)
         assert torch.equal(s1[0], s2[0]) and torch.equal(s1[1], s2[1])
 
+    def test_explicit_holdout(self) -> None:
+        model = DynamicsModel(
+            3,
+            1,
+            num_members=2,
+            num_elites=1,
+            hidden_sizes=(8,),
+            seed=0,
+            trainer_kwargs={"max_epochs": 2, "min_steps": 0},
+        )
+        obs, act = torch.randn(120, 3), torch.randn(120, 1)
+        report = model.fit(
+            obs[:100], act[:100], obs[:100] * 0.9, holdout=(obs[100:], act[100:], obs[100:] * 0.9)
+        )
+        assert report.num_train == 100 and report.num_holdout == 20
+        with pytest.raises(ValueError, match="holdout="):
+            model.fit(obs, act, obs, holdout_inputs=obs)
+
     def test_same_seed_same_weights(self) -> None:
         a, b = _toy_model(seed=2), _toy_model(seed=2)
         for k, v in a.state_dict().items():

@@ -210,6 +210,8 @@ class DynamicsModel(nn.Module):
         action: Tensor,
         next_obs: Tensor,
         reward: Tensor | None = None,
+        *,
+        holdout: tuple[Tensor, ...] | None = None,
         **fit_kwargs: Any,
     ) -> FitReport:
         """Refit the normalisation statistics and train the ensemble on the transitions.
@@ -219,6 +221,8 @@ class DynamicsModel(nn.Module):
             action (Tensor): `[N, a]`.
             next_obs (Tensor): `[N, o]`.
             reward (Tensor, optional): `[N]` (required when ``learn_reward=True``).
+            holdout (tuple, optional): ``(obs, action, next_obs[, reward])`` held-out
+                transitions for early stopping and elites instead of a random split.
             **fit_kwargs: forwarded to :meth:`EnsembleTrainer.fit` (``max_epochs``,
                 ``progress``, ...).
 
@@ -226,6 +230,40 @@ class DynamicsModel(nn.Module):
             FitReport; its NLL/MSE are in standardised target units. Also stored as
             :attr:`last_report`.
         """
+        if "holdout_inputs" in fit_kwargs or "holdout_targets" in fit_kwargs:
+            raise ValueError(
+                "DynamicsModel.fit takes holdout=(obs, action, next_obs[, reward]) in env units, "
+                "not holdout_inputs/holdout_targets."
+            )
+        inputs, targets = self._transitions(obs, action, next_obs, reward)
+        with torch.no_grad():
+            for buf_mean, buf_std, data in (
+                (self.input_mean, self.input_std, inputs),
+                (self.target_mean, self.target_std, targets),
+            ):
+                std = data.std(0) if data.shape[0] > 1 else torch.ones_like(data[0])
+                # A constant column carries no information; scale 1 keeps it finite off-data.
+                std = torch.where(std < 1e-6, torch.ones_like(std), std)
+                buf_mean.copy_(data.mean(0))
+                buf_std.copy_(std)
+        if holdout is not None:
+            if len(holdout) not in (3, 4):
+                raise ValueError("holdout must be (obs, action, next_obs[, reward]).")
+            hold_in, hold_tg = self._transitions(*holdout)
+            fit_kwargs["holdout_inputs"] = (hold_in - self.input_mean) / self.input_std
+            fit_kwargs["holdout_targets"] = (hold_tg - self.target_mean) / self.target_std
+        report = self.trainer.fit(
+            (inputs - self.input_mean) / self.input_std,
+            (targets - self.target_mean) / self.target_std,
+            **fit_kwargs,
+        )
+        self.last_report = report
+        return report
+
+    def _transitions(
+        self, obs: Tensor, action: Tensor, next_obs: Tensor, reward: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        # Checked raw model inputs [N, in] and targets [N, out] (deltas, then reward).
         obs, action, next_obs = (torch.as_tensor(t) for t in (obs, action, next_obs))
         if obs.dim() != 2 or action.dim() != 2 or next_obs.shape != obs.shape:
             raise ValueError(
@@ -249,23 +287,7 @@ class DynamicsModel(nn.Module):
         targets = next_obs - obs
         if self.learn_reward:
             targets = torch.cat([targets, reward.to(dev, dtype).unsqueeze(-1)], dim=-1)
-        with torch.no_grad():
-            for buf_mean, buf_std, data in (
-                (self.input_mean, self.input_std, inputs),
-                (self.target_mean, self.target_std, targets),
-            ):
-                std = data.std(0) if data.shape[0] > 1 else torch.ones_like(data[0])
-                # A constant column carries no information; scale 1 keeps it finite off-data.
-                std = torch.where(std < 1e-6, torch.ones_like(std), std)
-                buf_mean.copy_(data.mean(0))
-                buf_std.copy_(std)
-        report = self.trainer.fit(
-            (inputs - self.input_mean) / self.input_std,
-            (targets - self.target_mean) / self.target_std,
-            **fit_kwargs,
-        )
-        self.last_report = report
-        return report
+        return inputs, targets
 
     # ------------------------------------------------------------------------------------
     @torch.no_grad()

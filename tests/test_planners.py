@@ -348,8 +348,9 @@ class TestPETSPlanner:
             calls = []
             orig = env.step_tensors
 
-            def recording(obs, action, member, done=None, _orig=orig, _calls=calls):
-                out = _orig(obs, action, member, done)
+            def recording(obs, action, member, done=None, *, propagation=None, _orig=orig,
+                          _calls=calls):
+                out = _orig(obs, action, member, done, propagation=propagation)
                 _calls.append((member.clone(), out[3].clone()))
                 return out
 

@@ -44,15 +44,16 @@ DEFAULT_ENV = "mbrl/CartPoleSwingUp-v0"
 PRESETS: dict[str, dict[str, Any]] = {
     "mbrl/CartPoleSwingUp-v0": dict(
         num_members=5, num_elites=5, hidden_sizes=(200, 200), planning_horizon=15,
-        optim_steps=5, num_candidates=150, top_k=15, num_particles=8, episodes=10,
+        optim_steps=4, num_candidates=100, top_k=10, num_particles=5, episodes=10,
     ),
     "Pendulum-v1": dict(
-        num_members=5, num_elites=5, hidden_sizes=(200, 200, 200), planning_horizon=15,
-        optim_steps=4, num_candidates=150, top_k=15, num_particles=10, episodes=10,
+        num_members=5, num_elites=5, hidden_sizes=(200, 200), planning_horizon=15,
+        optim_steps=4, num_candidates=100, top_k=10, num_particles=5, episodes=10,
     ),
     "InvertedPendulum-v5": dict(
-        num_members=5, num_elites=5, hidden_sizes=(200, 200), planning_horizon=10,
-        optim_steps=3, num_candidates=100, top_k=10, num_particles=8, episodes=5,
+        num_members=5, num_elites=5, hidden_sizes=(200, 200), planning_horizon=15,
+        optim_steps=3, num_candidates=100, top_k=10, num_particles=5, episodes=5,
+        initial_steps=100,
     ),
 }
 
@@ -112,7 +113,8 @@ class PETS:
 
     Keyword Args:
         task (Task, optional): the reward/termination; default ``get_task(env_id)``.
-        num_members, num_elites, hidden_sizes: the ensemble (default 7, 5, ``(200,) * 4``).
+        num_members, num_elites, hidden_sizes: the ensemble (default 7, ``min(5,
+            num_members)``, ``(200,) * 4``).
         planning_horizon, optim_steps, num_candidates, top_k, num_particles, propagation,
             objective, optimizer: the planner (see :class:`~torchrl_mbrl.planners.PETSPlanner`;
             defaults are the PETS paper's setting).
@@ -140,9 +142,9 @@ class PETS:
         ...              planning_horizon=5, optim_steps=2, num_candidates=20, top_k=4,
         ...              num_particles=2, max_episode_steps=20, progress=False,
         ...              trainer_kwargs={"max_epochs": 5})
-        >>> rows = agent.learn(2)
-        >>> [r["episode"] for r in rows], sorted(rows[1])[:4]
-        ([0, 1], ['calibration_error', 'coverage_50', 'coverage_90', 'env_steps'])
+        >>> rows = agent.learn(1)  # one random episode, then one planned
+        >>> [(r["episode"], r["random"]) for r in rows], "holdout_nll" in rows[1]
+        ([(0, True), (1, False)], True)
     """
 
     def __init__(
@@ -152,7 +154,7 @@ class PETS:
         *,
         task: Task | None = None,
         num_members: int = 7,
-        num_elites: int = 5,
+        num_elites: int | None = None,
         hidden_sizes: Sequence[int] = (200, 200, 200, 200),
         planning_horizon: int = 15,
         optim_steps: int = 5,
@@ -219,7 +221,7 @@ class PETS:
         self.progress_bar = progress
         self.model_kwargs = dict(
             num_members=num_members,
-            num_elites=num_elites,
+            num_elites=min(5, num_members) if num_elites is None else num_elites,
             hidden_sizes=tuple(hidden_sizes),
             trainer_kwargs=dict(trainer_kwargs or {}),
         )
@@ -257,6 +259,7 @@ class PETS:
         self._planned_episodes = 0
         self._steps_since_fit = 0
         self.fitted = False
+        self._cpu_start = time.process_time()
         self.last_fit: dict[str, Any] = {}
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.logger: RunLogger | None = None
@@ -418,7 +421,8 @@ class PETS:
         model per action) and, when the model was refit after the episode, the fit's
         ``holdout_nll``, ``holdout_mse``, ``train_nll``, ``calibration_error``,
         ``coverage_50``/``coverage_90`` (standardised target units), ``epochs`` and
-        ``fit_time_s``.
+        ``fit_time_s``; ``cpu_time_s`` is the process CPU time so far (all threads) and
+        ``wall_time_s`` the wall time since the run directory was created.
         """
         if num_episodes < 1:
             raise ValueError(f"num_episodes must be >= 1, got {num_episodes}.")
@@ -442,6 +446,9 @@ class PETS:
                 if refit and self._steps_since_fit > 0:
                     row.update(self.fit_model())
                     row.pop("elites", None)
+                # process CPU seconds (all threads) since the agent was built: comparable
+                # across runs when the machine is shared, unlike wall time
+                row["cpu_time_s"] = time.process_time() - self._cpu_start
                 self._log(row)
                 new_rows.append(self.rows[-1])
                 if bar is not None:
@@ -560,6 +567,8 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--elite-members", type=int, default=None)
     m.add_argument("--hidden", type=int, nargs="+", default=None, help="hidden layer widths")
     m.add_argument("--initial-episodes", type=int, default=1)
+    m.add_argument("--initial-steps", type=int, default=None,
+                   help="random transitions before the first fit (default: preset, else 0)")
     m.add_argument("--retrain-every", type=int, default=1, help="episodes between retrains")
     m.add_argument("--retrain-every-steps", type=int, default=None)
     m.add_argument("--max-episode-steps", type=int, default=None)
@@ -584,6 +593,7 @@ def cli_main(argv: Sequence[str] | None = None) -> int:
         top_k=args.elites, num_particles=args.particles, num_members=args.ensemble_size,
         num_elites=args.elite_members,
         hidden_sizes=tuple(args.hidden) if args.hidden else None,
+        initial_steps=args.initial_steps,
     )
     kwargs = {**preset, **{k: v for k, v in overrides.items() if v is not None}}
     if "num_members" in kwargs and args.elite_members is None:

@@ -99,10 +99,24 @@ class PETSPlanner(MPCPlannerBase):
         total_model_rows (int): particle-steps since construction (a model-call budget).
 
     Examples:
-        >>> # see tests/test_planners.py for a runnable toy ModelEnv
-        >>> planner = PETSPlanner(model_env, planning_horizon=10, num_candidates=100,
-        ...                       top_k=10, num_particles=8)  # doctest: +SKIP
-        >>> real_env.rollout(200, planner)                    # doctest: +SKIP
+        >>> from tensordict import TensorDict
+        >>> from torchrl_mbrl.envs import ModelEnv, get_task
+        >>> from torchrl_mbrl.models import DynamicsModel
+        >>> task = get_task("Pendulum-v1")
+        >>> model = DynamicsModel(3, 1, task=task, num_members=3, num_elites=2,
+        ...                       hidden_sizes=(16,), seed=0)
+        >>> model_env = ModelEnv(model, task, action_low=-2.0, action_high=2.0, seed=0)
+        >>> planner = PETSPlanner(model_env, planning_horizon=5, optim_steps=2,
+        ...                       num_candidates=20, top_k=4, num_particles=4, seed=0)
+        >>> td = planner(TensorDict({"observation": torch.zeros(3)}, []))
+        >>> td["action"].shape, bool(td["action"].abs() <= 2.0)
+        (torch.Size([1]), True)
+        >>> planner.last_info["model_rows"]  # 20 candidates x 4 particles x 5 steps x 2 iters
+        800
+
+        As the policy of a real env (``GymWrapper(make_env("Pendulum-v1")).rollout(200,
+        planner)``) or of a torchrl ``Collector``, the planner reads ``"observation"`` and
+        writes ``"action"``.
     """
 
     def __init__(

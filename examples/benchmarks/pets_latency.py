@@ -1,0 +1,189 @@
+"""PETS planning latency per action at the reference setting, against the machine's matmul rate.
+
+Reference setting (PETS paper): 350 candidates, 35 elites, horizon 15, 5 CEM iterations,
+20 particles per candidate, an ensemble of 7 members x 4 hidden layers x 200 units (5
+elites). One action then pushes ``350 * 20 * 15 * 5 = 525,000`` particle-steps through the
+network. The script times :class:`torchrl_mbrl.planners.PETSPlanner` in several variants
+(fp32; bf16 autocast; ``torch.compile`` of the ensemble forward) and, on the same
+``ModelEnv``, torchrl's own ``CEMPlanner`` (one rollout per candidate, no particles: 20x
+fewer rows), and reports
+
+- wall seconds per action (median of ``--repeats``) and process CPU seconds per action
+  (all threads; on a shared machine wall time also counts other jobs' time slices);
+- achieved GFLOP/s of the network matmuls (counted analytically) next to the dense-matmul
+  rate measured in the same run at the same shapes and at a large square shape.
+
+Usage::
+
+    python examples/benchmarks/pets_latency.py --threads 2 --repeats 3 \
+        --out examples/benchmarks/results/pets_latency.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import itertools
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+
+import torch
+from tensordict import TensorDict
+from torchrl.modules.planners import CEMPlanner
+
+from torchrl_mbrl.envs import get_task
+from torchrl_mbrl.envs.model_env import ModelEnv
+from torchrl_mbrl.models import DynamicsModel
+from torchrl_mbrl.planners import PETSPlanner
+
+REF = dict(planning_horizon=15, optim_steps=5, num_candidates=350, top_k=35, num_particles=20)
+
+
+def cpu_name() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+        for line in out.splitlines():
+            if line.startswith("Model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def timed(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
+    """(median wall s, median process-CPU s) over ``repeats`` calls after one warm-up."""
+    fn()
+    walls, cpus = [], []
+    for _ in range(repeats):
+        w, c = time.perf_counter(), time.process_time()
+        fn()
+        walls.append(time.perf_counter() - w)
+        cpus.append(time.process_time() - c)
+    return statistics.median(walls), statistics.median(cpus)
+
+
+def matmul_rate(rows: int, width: int, dtype: torch.dtype, repeats: int = 20) -> float:
+    """GFLOP/s of ``[rows, width] @ [width, width]`` in ``dtype``."""
+    a = torch.randn(rows, width, dtype=dtype)
+    b = torch.randn(width, width, dtype=dtype)
+    wall, _ = timed(lambda: [a @ b for _ in range(repeats)], 3)
+    return 2 * rows * width * width * repeats / wall / 1e9
+
+
+def flops_per_row(model: DynamicsModel, hidden: tuple[int, ...]) -> int:
+    sizes = [model.in_features, *hidden, 2 * model.out_features]  # mean and log-var heads
+    return 2 * sum(a * b for a, b in itertools.pairwise(sizes))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--env", default="mbrl/CartPoleSwingUp-v0")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--variants", default="fp32,bf16,compile,torchrl_cem",
+                   help="comma list of fp32, bf16, compile, compile_bf16, torchrl_cem")
+    p.add_argument("--candidates", type=int, default=REF["num_candidates"])
+    p.add_argument("--particles", type=int, default=REF["num_particles"])
+    p.add_argument("--out", default=None, help="write a markdown results file here")
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    load_before = os.getloadavg()
+    task = get_task(args.env)
+    hidden = (200, 200, 200, 200)
+    model = DynamicsModel(task.obs_dim, task.action_dim, task=task, num_members=7,
+                          num_elites=5, hidden_sizes=hidden, seed=0)
+    model.ensemble.set_elites([0, 1, 2, 3, 4])
+    low = -torch.ones(task.action_dim)
+    menv = ModelEnv(model, task, action_low=low, action_high=-low, seed=0)
+    obs = torch.zeros(task.obs_dim)
+    td = TensorDict({"observation": obs}, [])
+    settings = dict(REF, num_candidates=args.candidates, top_k=args.candidates // 10,
+                    num_particles=args.particles)
+    rows_per_action = (settings["num_candidates"] * settings["num_particles"]
+                       * settings["planning_horizon"] * settings["optim_steps"])
+    frow = flops_per_row(model, hidden)
+    step_rows = settings["num_candidates"] * settings["num_particles"]
+    per_member = step_rows // 5
+    rates = {
+        "fp32 [rows/member, 200] @ [200, 200]": matmul_rate(per_member, 200, torch.float32),
+        "bf16 [rows/member, 200] @ [200, 200]": matmul_rate(per_member, 200, torch.bfloat16),
+        "fp32 2048^2": matmul_rate(2048, 2048, torch.float32, repeats=3),
+        "bf16 2048^2": matmul_rate(2048, 2048, torch.bfloat16, repeats=3),
+    }
+    results = []
+    orig_forward = model.ensemble.forward
+    for variant in [v.strip() for v in args.variants.split(",") if v.strip()]:
+        model.ensemble.forward = orig_forward
+        note = ""
+        if variant == "torchrl_cem":
+            planner = CEMPlanner(menv, settings["planning_horizon"], settings["optim_steps"],
+                                 settings["num_candidates"], settings["top_k"])
+            rows = settings["num_candidates"] * settings["planning_horizon"] * settings[
+                "optim_steps"]
+            note = "torchrl CEMPlanner: env.rollout per iteration, 1 particle per candidate"
+        else:
+            kwargs = {}
+            if "bf16" in variant:
+                kwargs["autocast_dtype"] = torch.bfloat16
+            if "compile" in variant:
+                try:
+                    model.ensemble.forward = torch.compile(orig_forward, dynamic=False)
+                except Exception as err:  # pragma: no cover - depends on the toolchain
+                    results.append((variant, None, None, None, f"compile failed: {err}"))
+                    continue
+            planner = PETSPlanner(menv, seed=0, **settings, **kwargs)
+            rows = rows_per_action
+        try:
+            wall, cpu = timed(lambda pl=planner: pl(td.clone()), args.repeats)
+        except Exception as err:  # record, don't hide, a variant that fails
+            results.append((variant, None, None, None, f"failed: {type(err).__name__}: {err}"))
+            continue
+        gflops = rows * frow / wall / 1e9
+        results.append((variant, wall, cpu, gflops, note))
+        print(f"{variant:12s} {wall:7.3f} s/action wall  {cpu:7.3f} s CPU  {gflops:6.1f} GFLOP/s",
+              flush=True)
+    model.ensemble.forward = orig_forward
+    load_after = os.getloadavg()
+    lines = [
+        "# PETS planning latency per action",
+        "",
+        f"- command: `{' '.join([os.path.basename(sys.executable), *sys.argv])}`",
+        f"- date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC",
+        f"- machine: {cpu_name()}, {os.cpu_count()} logical CPUs, torch {torch.__version__}, "
+        f"{args.threads} torch threads",
+        f"- load average before/after (1 min): {load_before[0]:.1f} / {load_after[0]:.1f} — "
+        "the 2 cores were shared with other jobs, so wall times include their time slices; "
+        "the CPU-time column is this process's own CPU time (all threads).",
+        f"- env/task: {args.env}; ensemble 7 x 4 x 200 (5 elites), model input "
+        f"{model.in_features}, output {model.out_features}; {frow / 1e3:.1f} kFLOP per row",
+        f"- setting: {settings}; {rows_per_action:,} particle-steps per action "
+        f"({rows_per_action * frow / 1e9:.0f} GFLOP of matmuls)",
+        "",
+        "Dense matmul rate measured in the same run (GFLOP/s):",
+        "",
+        "| shape | GFLOP/s |",
+        "|---|---|",
+        *[f"| {k} | {v:.1f} |" for k, v in rates.items()],
+        "",
+        "| variant | wall s/action | CPU s/action | achieved GFLOP/s | note |",
+        "|---|---|---|---|---|",
+    ]
+    for variant, wall, cpu, gflops, note in results:
+        if wall is None:
+            lines.append(f"| {variant} | - | - | - | {note} |")
+        else:
+            lines.append(f"| {variant} | {wall:.3f} | {cpu:.3f} | {gflops:.1f} | {note} |")
+    text = "\n".join(lines) + "\n"
+    print(text)
+    if args.out:
+        with open(args.out, "a" if os.path.exists(args.out) else "w") as f:
+            f.write(text + "\n")
+
+
+if __name__ == "__main__":
+    main()

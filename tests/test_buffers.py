@@ -130,3 +130,10 @@ class TestMixedReplayBuffer:
         obs, act, nxt, rew, done = _model_rows(4)
         with pytest.raises(ValueError, match="action"):
             buf.add_model_rows(obs, act[:, :1], nxt, rew, done)
+
+    def test_latest_transitions_wrap_around(self, device: torch.device) -> None:
+        buf = MixedReplayBuffer(5, OBS, ACT, device=device)
+        _fill_real(buf, 7)  # ring of 5: holds steps 2..6, newest at index 1
+        obs, *_ = buf.latest_transitions(3)
+        assert obs[:, 0].tolist() == [4.0, 5.0, 6.0]
+        assert buf.real_transitions()[0].shape == (5, 3)

@@ -19,13 +19,13 @@ ENV_ID = "Pendulum-v1"
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--episodes", type=int, default=10, help="episodes in total (1 random)")
+    p.add_argument("--episodes", type=int, default=10, help="planned episodes (after 1 random)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="runs/pets_pendulum")
     args = p.parse_args()
     settings = {k: v for k, v in PRESETS[ENV_ID].items() if k != "episodes"}
     agent = PETS(ENV_ID, seed=args.seed, out_dir=args.out, **settings)
-    for r in agent.learn(args.episodes - 1):
+    for r in agent.learn(args.episodes):
         print(f"episode {r['episode']:2d}  return {r['return']:8.1f}")
 
 

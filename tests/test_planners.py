@@ -374,6 +374,22 @@ class TestPETSPlanner:
                     assert (outs != rollout[0][0]).any()  # redrawn every step
                     assert (outs[1:] != outs[:-1]).any()
 
+    def test_bf16_autocast_goes_through_the_model(self):
+        env = small_model_env()
+        planner = small_planner(env, autocast_dtype=torch.bfloat16)
+        seen = []
+        orig = env.dynamics_model.sample
+
+        def spy(*args, **kwargs):
+            seen.append(env.dynamics_model.sample_dtype)
+            return orig(*args, **kwargs)
+
+        env.dynamics_model.sample = spy
+        action = planner(TensorDict({"observation": torch.zeros(4)}, []))["action"]
+        assert torch.isfinite(action).all() and action.dtype == torch.float32
+        assert seen and all(d == torch.bfloat16 for d in seen)
+        assert env.dynamics_model.sample_dtype is None  # restored after the call
+
     def test_epistemic_needs_tsinf(self):
         with pytest.raises(ValueError, match="tsinf"):
             small_planner(double_integrator(), propagation="ts1", epistemic_coef=-1.0)

@@ -544,7 +544,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--env", default=DEFAULT_ENV, help="env id with a registered Task")
     p.add_argument("--episodes", type=int, default=None,
-                   help="episodes in total, random ones included (default: the env's preset, "
+                   help="planned episodes, after the random ones (default: the env's preset, "
                         "else 10)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="run directory (default runs/pets/<env>-s<seed>)")

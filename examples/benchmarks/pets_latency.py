@@ -67,12 +67,15 @@ def timed(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
     return statistics.median(walls), statistics.median(cpus)
 
 
-def matmul_rate(rows: int, width: int, dtype: torch.dtype, repeats: int = 20) -> float:
-    """GFLOP/s of ``[rows, width] @ [width, width]`` in ``dtype``."""
+def matmul_rate(
+    rows: int, width: int, dtype: torch.dtype, repeats: int = 20
+) -> tuple[float, float]:
+    """GFLOP per wall second and per process-CPU second of ``[rows, width] @ [width, width]``."""
     a = torch.randn(rows, width, dtype=dtype)
     b = torch.randn(width, width, dtype=dtype)
-    wall, _ = timed(lambda: [a @ b for _ in range(repeats)], 3)
-    return 2 * rows * width * width * repeats / wall / 1e9
+    wall, cpu = timed(lambda: [a @ b for _ in range(repeats)], 3)
+    flop = 2 * rows * width * width * repeats
+    return flop / wall / 1e9, flop / max(cpu, 1e-9) / 1e9
 
 
 def flops_per_row(model: DynamicsModel, hidden: tuple[int, ...]) -> int:
@@ -134,19 +137,21 @@ def main() -> None:
                 try:
                     model.ensemble.forward = torch.compile(orig_forward, dynamic=False)
                 except Exception as err:  # pragma: no cover - depends on the toolchain
-                    results.append((variant, None, None, None, f"compile failed: {err}"))
+                    results.append((variant, None, None, None, None, f"compile failed: {err}"))
                     continue
             planner = PETSPlanner(menv, seed=0, **settings, **kwargs)
             rows = rows_per_action
         try:
             wall, cpu = timed(lambda pl=planner: pl(td.clone()), args.repeats)
         except Exception as err:  # record, don't hide, a variant that fails
-            results.append((variant, None, None, None, f"failed: {type(err).__name__}: {err}"))
+            results.append(
+                (variant, None, None, None, None, f"failed: {type(err).__name__}: {err}")
+            )
             continue
-        gflops = rows * frow / wall / 1e9
-        results.append((variant, wall, cpu, gflops, note))
-        print(f"{variant:12s} {wall:7.3f} s/action wall  {cpu:7.3f} s CPU  {gflops:6.1f} GFLOP/s",
-              flush=True)
+        gflops, gflops_cpu = rows * frow / wall / 1e9, rows * frow / max(cpu, 1e-9) / 1e9
+        results.append((variant, wall, cpu, gflops, gflops_cpu, note))
+        print(f"{variant:12s} {wall:7.3f} s/action wall  {cpu:7.3f} s CPU  {gflops:6.1f} GFLOP/s "
+              f"{gflops_cpu:6.1f} GFLOP/CPU-s", flush=True)
     model.ensemble.forward = orig_forward
     load_after = os.getloadavg()
     lines = [
@@ -164,20 +169,23 @@ def main() -> None:
         f"- setting: {settings}; {rows_per_action:,} particle-steps per action "
         f"({rows_per_action * frow / 1e9:.0f} GFLOP of matmuls)",
         "",
-        "Dense matmul rate measured in the same run (GFLOP/s):",
+        f"Dense matmul rate measured in the same run ({args.threads} thread(s)):",
         "",
-        "| shape | GFLOP/s |",
-        "|---|---|",
-        *[f"| {k} | {v:.1f} |" for k, v in rates.items()],
+        "| shape | GFLOP/s (wall) | GFLOP per CPU-second |",
+        "|---|---|---|",
+        *[f"| {k} | {w:.1f} | {c:.1f} |" for k, (w, c) in rates.items()],
         "",
-        "| variant | wall s/action | CPU s/action | achieved GFLOP/s | note |",
-        "|---|---|---|---|---|",
+        "| variant | wall s/action | CPU s/action | GFLOP/s (wall) | GFLOP per CPU-s | note |",
+        "|---|---|---|---|---|---|",
     ]
-    for variant, wall, cpu, gflops, note in results:
+    for variant, wall, cpu, gflops, gflops_cpu, note in results:
         if wall is None:
-            lines.append(f"| {variant} | - | - | - | {note} |")
+            lines.append(f"| {variant} | - | - | - | - | {note} |")
         else:
-            lines.append(f"| {variant} | {wall:.3f} | {cpu:.3f} | {gflops:.1f} | {note} |")
+            lines.append(
+                f"| {variant} | {wall:.3f} | {cpu:.3f} | {gflops:.1f} | {gflops_cpu:.1f} "
+                f"| {note} |"
+            )
     text = "\n".join(lines) + "\n"
     print(text)
     if args.out:

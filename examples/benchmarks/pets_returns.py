@@ -54,8 +54,7 @@ def run(env_id: str, optimizer: str, seed: int, args: argparse.Namespace) -> dic
         preset["num_candidates"] = icem_candidates(preset, args.icem_budget)
     out = Path(args.run_dir) / f"{env_id.replace('/', '_')}-{optimizer}-s{seed}"
     agent = PETS(env_id, seed=seed, optimizer=optimizer, out_dir=out, progress=False, **preset)
-    rows = agent.learn(episodes - agent.initial_episodes if env_id != "InvertedPendulum-v5"
-                       else episodes)
+    rows = agent.learn(episodes)  # planned episodes, after the random phase
     planned = [r for r in rows if not r["random"]]
     return dict(env_id=env_id, optimizer=optimizer, seed=seed, rows=rows,
                 num_candidates=preset["num_candidates"],
@@ -85,7 +84,8 @@ def main() -> None:
     p.add_argument("--envs", nargs="+", default=list(PRESETS))
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
     p.add_argument("--optimizers", nargs="+", default=["cem", "icem"])
-    p.add_argument("--episodes", type=int, default=None, help="default: the preset's")
+    p.add_argument("--episodes", type=int, default=None,
+                   help="planned episodes (default: the preset's)")
     p.add_argument("--icem-budget", type=float, default=1 / 3)
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--run-dir", default="runs/bench_pets_returns")

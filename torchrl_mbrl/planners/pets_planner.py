@@ -6,6 +6,7 @@ import contextlib
 import inspect
 import math
 import time
+from collections.abc import Iterator
 from typing import TYPE_CHECKING, Any
 
 import torch
@@ -345,9 +346,14 @@ class PETSPlanner(MPCPlannerBase):
         self.total_model_rows += rows * h
         return returns.view(b, n, p), particle_members
 
-    def _autocast(self):
+    def _autocast(self) -> contextlib.AbstractContextManager:
         if self.autocast_dtype is None:
             return contextlib.nullcontext()
+        dyn = getattr(self.env, "dynamics_model", None)
+        if dyn is not None and hasattr(dyn, "sample_dtype"):
+            # DynamicsModel runs its own autocast region (and disables an outer one), so the
+            # planner's choice goes through its sample_dtype for the duration of the call.
+            return _swapped(dyn, "sample_dtype", self.autocast_dtype)
         device_type = self._device.type if self._device is not None else "cpu"
         return torch.autocast(device_type, dtype=self.autocast_dtype)
 
@@ -428,6 +434,16 @@ class PETSPlanner(MPCPlannerBase):
 
     def extra_repr(self) -> str:
         return ", ".join(f"{k}={v!r}" for k, v in self.settings().items())
+
+
+@contextlib.contextmanager
+def _swapped(obj: Any, name: str, value: Any) -> Iterator[None]:
+    old = getattr(obj, name)
+    setattr(obj, name, value)
+    try:
+        yield
+    finally:
+        setattr(obj, name, old)
 
 
 def _to_float(x: torch.Tensor) -> float:

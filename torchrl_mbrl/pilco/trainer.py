@@ -332,8 +332,9 @@ class PILCO:
         best: list[Any] = [math.inf, copy.deepcopy(self.controller.state_dict())]
 
         def track(loss: Tensor) -> None:
-            if float(loss) < best[0]:
-                best[0], best[1] = float(loss), copy.deepcopy(self.controller.state_dict())
+            value = float(loss.detach())
+            if value < best[0]:
+                best[0], best[1] = value, copy.deepcopy(self.controller.state_dict())
 
         try:
             self._run_optimizer(params, track)

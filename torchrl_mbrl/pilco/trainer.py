@@ -83,9 +83,11 @@ class PILCO:
     Examples:
         >>> agent = PILCO("mbrl/CartPoleSwingUp-v0", seed=0, num_basis=10, opt_iters=2,
         ...               progress=False)
-        >>> rows = agent.learn(1)
-        >>> [r["trial"] for r in rows], sorted(rows[-1])[:4]
-        ([0, 1], ['action_std', 'env_steps', 'fit_seconds', 'gp_neg_mll'])
+        >>> rows = agent.learn(1)  # the random rollout (trial 0), then one PILCO trial
+        >>> [(r["trial"], r["env_steps"]) for r in rows]
+        [(0, 40), (1, 80)]
+        >>> {"return", "success", "predicted_cost", "realised_cost"} <= set(rows[-1])
+        True
     """
 
     def __init__(

@@ -148,13 +148,26 @@ def errors(mean, cov, mean_mc, cov_mc) -> tuple[float, float]:
     return e_mean, e_cov
 
 
-def timeit(fn: Callable[[], object], repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
+def timeit_interleaved(fns: dict[str, tuple[Callable[[], object], int]]) -> dict[str, float]:
+    """Median wall time of each function, calls interleaved round-robin (one warm-up each)."""
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for fn, _ in fns.values():
         fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    for r in range(max(reps for _, reps in fns.values())):
+        for k, (fn, reps) in fns.items():
+            if r < reps:
+                t0 = time.perf_counter()
+                fn()
+                times[k].append(time.perf_counter() - t0)
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
+def no_grad(fn: Callable[[], object]) -> Callable[[], object]:
+    def run() -> object:
+        with torch.no_grad():
+            return fn()
+
+    return run
 
 
 def grad_step(next_fn, mean: torch.Tensor, cov: torch.Tensor) -> Callable[[], None]:
@@ -243,20 +256,35 @@ def run_size(n: int, X_all: torch.Tensor, Y_all: torch.Tensor, args: argparse.Na
 
     m, S = test_gaussians(X, 1, args.seed + 1)[0]
     print("   timing ...", flush=True)
-    with torch.no_grad():
-        row["mm_ours_s"] = timeit(lambda: ours_next(ours, m, S), args.repeats)
-        if sparse is not None:
-            row["mm_ours_sparse_s"] = timeit(lambda: ours_next(sparse, m, S), args.repeats)
-        row["mm_torchrl_s"] = timeit(lambda: torchrl_next(tr, m, S), args.torchrl_repeats)
-    row["grad_ours_s"] = timeit(grad_step(lambda a, b: ours_next(ours, a, b), m, S), args.repeats)
+    # Interleaved, so that both implementations see the same (shared, fluctuating) CPU load.
+    fns: dict[str, tuple[Callable[[], object], int]] = {
+        "mm_ours_s": (no_grad(lambda: ours_next(ours, m, S)), args.repeats),
+        "mm_torchrl_s": (no_grad(lambda: torchrl_next(tr, m, S)), args.torchrl_repeats),
+        "grad_ours_s": (grad_step(lambda a, b: ours_next(ours, a, b), m, S), args.repeats),
+        "grad_torchrl_s": (
+            grad_step(lambda a, b: torchrl_next(tr, a, b), m, S),
+            args.torchrl_repeats,
+        ),
+    }
     if sparse is not None:
-        row["grad_ours_sparse_s"] = timeit(
-            grad_step(lambda a, b: ours_next(sparse, a, b), m, S), args.repeats
+        fns["mm_ours_sparse_s"] = (no_grad(lambda: ours_next(sparse, m, S)), args.repeats)
+        fns["grad_ours_sparse_s"] = (
+            grad_step(lambda a, b: ours_next(sparse, a, b), m, S),
+            args.repeats,
         )
-    row["grad_torchrl_s"] = timeit(
-        grad_step(lambda a, b: torchrl_next(tr, a, b), m, S), args.torchrl_repeats
-    )
+    row.update(timeit_interleaved(fns))
     return row
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
 
 
 def main() -> None:
@@ -274,6 +302,7 @@ def main() -> None:
 
     warnings.filterwarnings("ignore")  # botorch's input-scaling / optimizer notices
     torch.manual_seed(args.seed)
+    load_start = os.getloadavg()[0]
     X_all, Y_all = collect(max(args.sizes), seed=args.seed)
     results = []
     for n in args.sizes:
@@ -289,9 +318,10 @@ def main() -> None:
             if v is not None
         ),
         "date_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M"),
-        "machine": f"{platform.machine()} {platform.processor() or ''} "
+        "machine": f"{platform.machine()} {cpu_model()} "
         f"({os.cpu_count()} cores visible), {platform.system()}",
         "threads": torch.get_num_threads(),
+        "load": f"1-min load average {load_start:.1f} at start, {os.getloadavg()[0]:.1f} at end",
         "versions": f"python {platform.python_version()}, torch {torch.__version__}, "
         f"botorch {botorch.__version__}",
     }
@@ -313,8 +343,9 @@ def render(meta: dict, results: list[dict], args: argparse.Namespace) -> str:
         f"- Command: `{meta['command']}`",
         f"- Date (UTC): {meta['date_utc']}; machine: {meta['machine']}; torch threads: "
         f"{meta['threads']}; {meta['versions']}.",
-        "- The CPU was **shared** with other jobs while this ran: timings are noisy (the ratio",
-        "  between the two implementations, measured back to back, is the robust number).",
+        f"- The CPU was **shared** with other jobs while this ran ({meta['load']} on "
+        f"{os.cpu_count()} cores): absolute timings are inflated and noisy; the ratio between",
+        "  the two implementations (timed interleaved, medians) is the robust number.",
         "- Data: cart-pole swing-up transitions under uniform random forces (seed "
         f"{args.seed}); 6 GP inputs, 5 outputs; the first n transitions for each n.",
         f"- Accuracy: {args.num_gaussians} input Gaussians around training states, Monte "

@@ -146,7 +146,12 @@ class TestPETS:
             initial_steps=100, max_episode_steps=100, progress=False,
             trainer_kwargs={"max_epochs": 100},
         )
-        rows = agent.learn(3)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)  # the measured numbers below; also no OpenMP spin on busy CI
+        try:
+            rows = agent.learn(3)
+        finally:
+            torch.set_num_threads(threads)
         planned = [r["return"] for r in rows if not r["random"]]
         assert random_mean < 10.0
         # measured: random 5.3, planned [27, 55, 91] (100-step cap)

@@ -45,6 +45,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     "mbrl/CartPoleSwingUp-v0": dict(
         num_members=5, num_elites=5, hidden_sizes=(200, 200), planning_horizon=15,
         optim_steps=4, num_candidates=100, top_k=10, num_particles=5, episodes=10,
+        # with a few hundred rows the default early stopping (20 % holdout, patience 10)
+        # stops while the model still improves near upright; measured on seed 0: returns
+        # 26.1 vs 10.7 at episode 10
+        trainer_kwargs=dict(holdout_ratio=0.1, patience=25, max_epochs=600),
     ),
     "Pendulum-v1": dict(
         num_members=5, num_elites=5, hidden_sizes=(200, 200), planning_horizon=15,
@@ -604,7 +608,9 @@ def cli_main(argv: Sequence[str] | None = None) -> int:
     )
     if args.bf16:
         planner_kwargs["autocast_dtype"] = torch.bfloat16
-    trainer_kwargs = {"max_epochs": args.max_epochs} if args.max_epochs else None
+    trainer_kwargs = dict(kwargs.pop("trainer_kwargs", {}))
+    if args.max_epochs:
+        trainer_kwargs["max_epochs"] = args.max_epochs
     agent = PETS(
         args.env, seed=args.seed, optimizer=args.optimizer, propagation=args.propagation,
         objective=args.objective, planner_kwargs=planner_kwargs, trainer_kwargs=trainer_kwargs,

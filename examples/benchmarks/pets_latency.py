@@ -89,7 +89,8 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--variants", default="fp32,bf16,compile,torchrl_cem",
-                   help="comma list of fp32, bf16, compile, compile_bf16, torchrl_cem")
+                   help="comma list of fp32, bf16, compile, compile_bf16, torchrl_cem; a "
+                        "'_nochunk' suffix turns off the ensemble's row chunking")
     p.add_argument("--candidates", type=int, default=REF["num_candidates"])
     p.add_argument("--particles", type=int, default=REF["num_particles"])
     p.add_argument("--out", default=None, help="write a markdown results file here")
@@ -120,9 +121,11 @@ def main() -> None:
     }
     results = []
     orig_forward = model.ensemble.forward
+    orig_chunk = model.ensemble.inference_chunk_rows
     for variant in [v.strip() for v in args.variants.split(",") if v.strip()]:
         model.ensemble.forward = orig_forward
-        note = ""
+        model.ensemble.inference_chunk_rows = 0 if variant.endswith("_nochunk") else orig_chunk
+        note = "ensemble row chunking off" if variant.endswith("_nochunk") else ""
         if variant == "torchrl_cem":
             planner = CEMPlanner(menv, settings["planning_horizon"], settings["optim_steps"],
                                  settings["num_candidates"], settings["top_k"])

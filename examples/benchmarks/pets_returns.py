@@ -116,7 +116,7 @@ def main() -> None:
         "evaluations per action",
         "",
         "| env | optimizer | seed | candidates | model rows/action | plan ms/action | "
-        "CPU s total | returns per episode (episode 0 = random) | verdict |",
+        "CPU s total | returns per episode (random-action episodes first) | verdict |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for res in results:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
+import time
 from collections.abc import Callable, Mapping
 from typing import Any, TypeVar
 
@@ -317,8 +318,12 @@ class MBPO(SAC):
         # the model needs a few rows to split off a holdout (learning_starts=0 reaches here
         # after one step); until then SAC trains on real data only
         if due and self.replay_buffer.size() * self.replay_buffer.n_envs >= 10:
+            start = time.perf_counter()
             self.train_dynamics_model()
+            fitted = time.perf_counter()
             self.generate_branches()
+            self._record("fit_time_s", fitted - start)
+            self._record("rollout_time_s", time.perf_counter() - fitted)
             self._last_model_train_step = self.num_timesteps
         self.replay_buffer.real_ratio = self.real_ratio
         super().train(gradient_steps, batch_size)

@@ -578,7 +578,9 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--max-episode-steps", type=int, default=None)
     m.add_argument("--max-epochs", type=int, default=None, help="cap on training epochs per fit")
     m.add_argument("--device", default="cpu")
-    m.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
+    m.add_argument("--threads", type=int, default=1,
+                   help="torch.set_num_threads (0 keeps torch's default); at these model "
+                        "sizes a second thread buys little, and 1 reproduces the recorded runs")
     m.add_argument("--no-progress", action="store_true")
     m.add_argument("--no-save", action="store_true", help="do not write model.pt")
     return p
@@ -587,7 +589,7 @@ def _parser() -> argparse.ArgumentParser:
 def cli_main(argv: Sequence[str] | None = None) -> int:
     """``mbrl train pets [options]``: run PETS and write a run directory. Returns 0."""
     args = _parser().parse_args(list(argv or []))
-    if args.threads is not None:
+    if args.threads:
         torch.set_num_threads(args.threads)
     preset = dict(PRESETS.get(args.env, {}))
     episodes = args.episodes or preset.pop("episodes", 10)

@@ -305,7 +305,10 @@ class PETS:
             return
         try:
             _, info = inner.reset()
-        except Exception:  # pragma: no cover - env without a plain reset
+            if isinstance(info, dict) and "is_success" not in info:
+                # Fetch envs report it only after a step; every episode starts with a reset.
+                _, _, _, _, info = inner.step(inner.action_space.sample())
+        except Exception:  # pragma: no cover - env without a plain reset/step
             return
         if isinstance(info, dict) and "is_success" in info:
             self.env.set_info_dict_reader(_SuccessReader())

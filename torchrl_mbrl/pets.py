@@ -43,7 +43,12 @@ DEFAULT_ENV = "mbrl/CartPoleSwingUp-v0"
 # horizon 15, 5 iterations, 20 particles.
 PRESETS: dict[str, dict[str, Any]] = {
     "mbrl/CartPoleSwingUp-v0": dict(
-        num_members=5, num_elites=5, hidden_sizes=(200, 200), planning_horizon=15,
+        # 3 hidden layers, not 2: measured (2026-12-14, 1 thread, shared 2-core EPYC) success
+        # within 10 planned episodes on seeds 0/1/2 (first at episodes 9/9/8; ~100-107 s CPU per
+        # run), vs seed 0 without success (return 26.1 at episode 10) with (200, 200). A 4x
+        # planning budget (200 candidates, 10 particles) with (200, 200) was no better on seed 0
+        # (10.8 at episode 5) and ~1.7x the CPU time.
+        num_members=5, num_elites=5, hidden_sizes=(200, 200, 200), planning_horizon=15,
         optim_steps=4, num_candidates=100, top_k=10, num_particles=5, episodes=10,
         # with a few hundred rows the default early stopping (20 % holdout, patience 10)
         # stops while the model still improves near upright; measured on seed 0: returns

@@ -125,15 +125,7 @@ def _make_pendulum(seed: int | None) -> gym.Env:
 
 
 def _make_cartpole(seed: int | None) -> gym.Env:
-    import torchrl_mbrl  # noqa: F401 - registers mbrl/CartPoleSwingUp-v0 (once that lands)
-
-    if "mbrl/CartPoleSwingUp-v0" not in gym.registry:
-        # Until the package registers the id itself: the env's documented spec.
-        gym.register(
-            "mbrl/CartPoleSwingUp-v0",
-            entry_point="torchrl_mbrl.envs.cartpole_swingup:CartPoleSwingUpEnv",
-            max_episode_steps=40,
-        )
+    # `import torchrl_mbrl` (run before any submodule) registers the id with gymnasium.
     return make_env("mbrl/CartPoleSwingUp-v0", seed=seed)
 
 

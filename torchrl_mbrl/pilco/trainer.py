@@ -351,32 +351,26 @@ class PILCO:
         return min(value, best[0]) if math.isfinite(value) else value
 
     def _run_optimizer(self, params: list[Tensor], track: Any) -> None:
+        def loss_and_grad(opt: torch.optim.Optimizer) -> Tensor:
+            opt.zero_grad()
+            loss = self.expected_cost()
+            if not torch.isfinite(loss):
+                raise FloatingPointError("PILCO's expected cost became NaN/inf")
+            track(loss)
+            loss.backward()
+            return loss
+
         if self.optimizer == "lbfgs":
-            opt = torch.optim.LBFGS(
+            lbfgs = torch.optim.LBFGS(
                 params, lr=1.0, max_iter=self.opt_iters, line_search_fn="strong_wolfe",
                 tolerance_grad=1e-7, tolerance_change=1e-9, history_size=50,
             )
-
-            def closure() -> Tensor:
-                opt.zero_grad()
-                loss = self.expected_cost()
-                if not torch.isfinite(loss):
-                    raise FloatingPointError("PILCO's expected cost became NaN/inf")
-                track(loss)
-                loss.backward()
-                return loss
-
-            opt.step(closure)
+            lbfgs.step(lambda: loss_and_grad(lbfgs))
         else:
-            opt = torch.optim.Adam(params, lr=self.lr)
+            adam = torch.optim.Adam(params, lr=self.lr)
             for _ in range(self.opt_iters):
-                opt.zero_grad()
-                loss = self.expected_cost()
-                if not torch.isfinite(loss):
-                    raise FloatingPointError("PILCO's expected cost became NaN/inf")
-                track(loss)
-                loss.backward()
-                opt.step()
+                loss_and_grad(adam)
+                adam.step()
 
     def optimise_policy(self) -> dict[str, float]:
         """Minimise ``J`` over the controller's parameters (with optional restarts)."""

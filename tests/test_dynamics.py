@@ -170,6 +170,20 @@ class TestPropagation:
         assert (err < 0.05 * model.target_std).all(), (err, model.target_std)
         assert (err > 0).any()  # really ran in bf16
 
+    def test_caller_autocast_is_not_disabled(self) -> None:
+        # Without sample_dtype the model opens no precision region of its own, so a caller's
+        # torch.autocast reaches the ensemble (it used to be silently switched off).
+        model = _toy_model()
+        obs, act = torch.randn(300, 3), torch.rand(300, 1)
+        member = model.sample_members((300,))
+        full, _, _ = model.sample(obs, act, member, deterministic=True)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            low, _, _ = model.sample(obs, act, member, deterministic=True)
+        assert low.dtype == torch.float32
+        err = (full - low).abs().max(0).values
+        assert (err < 0.05 * model.target_std).all(), (err, model.target_std)
+        assert (err > 0).any()
+
     def test_same_generator_same_samples(self) -> None:
         model = _toy_model()
         obs, act = torch.randn(10, 4, 3), torch.rand(10, 4, 1)

@@ -10,6 +10,7 @@ next-state sampling for particles under the propagation schemes of the reference
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
@@ -398,11 +399,13 @@ class DynamicsModel(nn.Module):
                 f"member must have the leading shape of obs {tuple(batch)}, got "
                 f"{tuple(member.shape)}."
             )
-        with torch.autocast(
-            x.device.type,
-            dtype=self.sample_dtype or torch.float32,
-            enabled=self.sample_dtype is not None,
-        ):
+        # Without a sample_dtype, open no autocast region: a caller's own autocast applies.
+        precision = (
+            contextlib.nullcontext()
+            if self.sample_dtype is None
+            else torch.autocast(x.device.type, dtype=self.sample_dtype)
+        )
+        with precision:
             if propagation == "expectation":
                 mean, log_var = self.ensemble(x, self.elite_indices)
             else:

@@ -351,8 +351,8 @@ class PETSPlanner(MPCPlannerBase):
             return contextlib.nullcontext()
         dyn = getattr(self.env, "dynamics_model", None)
         if dyn is not None and hasattr(dyn, "sample_dtype"):
-            # DynamicsModel runs its own autocast region (and disables an outer one), so the
-            # planner's choice goes through its sample_dtype for the duration of the call.
+            # Only the ensemble calls should run in low precision, not the task's reward or
+            # the state update, so the choice goes through the model's sample_dtype.
             return _swapped(dyn, "sample_dtype", self.autocast_dtype)
         device_type = self._device.type if self._device is not None else "cpu"
         return torch.autocast(device_type, dtype=self.autocast_dtype)

@@ -145,6 +145,22 @@ class TestPropagation:
         torch.testing.assert_close(a, b)
         torch.testing.assert_close(a, model.predict(obs, act).next_obs_mean)
 
+    def test_elite_mean_step_mean_and_disagreement(self) -> None:
+        model = _toy_model(learn_reward=True)
+        g = torch.Generator().manual_seed(2)
+        obs, act = torch.randn(6, 5, 3, generator=g), torch.rand(6, 5, 1, generator=g)
+        nxt, reward, spread = model.elite_mean_step(obs, act)
+        assert nxt.shape == (6, 5, 3) and reward.shape == (6, 5) and spread.shape == (6, 5)
+        pred = model.predict(obs.reshape(30, 3), act.reshape(30, 1))
+        torch.testing.assert_close(nxt.reshape(30, 3), pred.next_obs_mean)
+        torch.testing.assert_close(reward.reshape(30), pred.reward_mean)
+        # epistemic variance in normalised target units, averaged over the obs dims
+        normalised = pred.epistemic_var / model.target_std[:3].pow(2)
+        torch.testing.assert_close(spread.reshape(30), normalised.mean(-1).sqrt())
+        # far outside the training inputs the elites disagree much more than inside them
+        _, _, far = model.elite_mean_step(torch.full((1, 3), 8.0), torch.ones(1, 1))
+        assert far.item() > 5 * spread.median().item()
+
     def test_sampling_noise_matches_aleatoric_variance(self) -> None:
         model = _toy_model()
         obs, act = torch.zeros(20000, 3), torch.zeros(20000, 1)

@@ -390,6 +390,48 @@ class TestPETSPlanner:
         assert seen and all(d == torch.bfloat16 for d in seen)
         assert env.dynamics_model.sample_dtype is None  # restored after the call
 
+    def test_disagreement_penalty_steers_back_to_the_data(self):
+        # Zero reward everywhere: only the penalty can tell candidates apart. The nominal
+        # step's "disagreement" is the distance of the position from 0 (where the data would
+        # be), so from x = 1 the plan must push the cart back, hard.
+        class PenalisedEnv(LinearModelEnv):
+            def nominal_step(self, obs, action, done=None):
+                nxt = obs @ self.A.T + action @ self.B.T
+                zero = torch.zeros(obs.shape[:-1], device=obs.device)
+                return nxt, zero, zero.bool(), nxt[..., 0].abs()
+
+        def make():
+            A, B = np.array([[1.0, 0.1], [0.0, 1.0]]), np.array([[0.005], [0.1]])
+            return PenalisedEnv(A, B, np.zeros((2, 2)), np.zeros((1, 1)), -10.0, 10.0)
+
+        obs = TensorDict({"observation": torch.tensor([1.0, 0.0])}, [])
+        kw = dict(planning_horizon=15, optim_steps=4, num_candidates=64, top_k=8)
+        actions = [float(small_planner(make(), seed=s, disagreement_coef=1.0, **kw)(
+            obs.clone())["action"]) for s in range(3)]
+        assert all(a < -5.0 for a in actions), actions
+        planner = small_planner(make(), disagreement_coef=1.0, **kw)
+        planner(obs.clone())
+        # particle rows (64 x 4 per step) plus one nominal row per candidate (1 "elite")
+        assert planner.last_info["model_rows"] == (64 * 4 + 64) * 15 * 4
+        # without the penalty the zero reward leaves the first action undecided
+        free = [float(small_planner(make(), seed=s, **kw)(obs.clone())["action"])
+                for s in range(3)]
+        assert not all(a < -5.0 for a in free), free
+        with pytest.raises(ValueError, match="nominal_step"):
+            small_planner(double_integrator(), disagreement_coef=1.0)
+        with pytest.raises(ValueError, match="disagreement_coef"):
+            small_planner(make(), disagreement_coef=-1.0)
+
+    def test_disagreement_penalty_with_model_env(self):
+        env = small_model_env(propagation="ts1")
+        obs = TensorDict({"observation": torch.tensor([0.0, 0.05, 0.0, 0.0])}, [])
+        planner = small_planner(env, propagation="ts1", disagreement_coef=2.0)
+        action = planner(obs)["action"]
+        assert torch.isfinite(action).all() and action.abs().max() <= 3.0
+        assert planner.settings()["disagreement_coef"] == 2.0
+        # 16 x 4 particles plus 16 nominal rows on each of the 4 elites, 5 steps, 2 iterations
+        assert planner.last_info["model_rows"] == (16 * 4 + 16 * 4) * 5 * 2
+
     def test_epistemic_needs_tsinf(self):
         with pytest.raises(ValueError, match="tsinf"):
             small_planner(double_integrator(), propagation="ts1", epistemic_coef=-1.0)

@@ -573,6 +573,9 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--cvar-level", type=float, default=0.1)
     g.add_argument("--epistemic-coef", type=float, default=0.0,
                    help="<0 penalises, >0 rewards ensemble disagreement (tsinf only)")
+    g.add_argument("--disagreement-coef", type=float, default=0.0,
+                   help="penalty on the ensemble's next-state disagreement along each "
+                        "candidate's mean trajectory (an explicit risk choice; 0 = PETS)")
     g.add_argument("--bf16", action="store_true", help="plan under bfloat16 autocast")
     m = p.add_argument_group("model and loop")
     m.add_argument("--ensemble-size", type=int, default=None)
@@ -614,7 +617,8 @@ def cli_main(argv: Sequence[str] | None = None) -> int:
         kwargs["num_elites"] = min(kwargs.get("num_elites", 5), kwargs["num_members"])
     out = Path(args.out or Path("runs") / "pets" / f"{args.env.replace('/', '_')}-s{args.seed}")
     planner_kwargs: dict[str, Any] = dict(
-        risk_coef=args.risk_coef, cvar_level=args.cvar_level, epistemic_coef=args.epistemic_coef
+        risk_coef=args.risk_coef, cvar_level=args.cvar_level, epistemic_coef=args.epistemic_coef,
+        disagreement_coef=args.disagreement_coef,
     )
     if args.bf16:
         planner_kwargs["autocast_dtype"] = torch.bfloat16

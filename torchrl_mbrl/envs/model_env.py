@@ -155,6 +155,37 @@ class ModelEnv(ModelBasedEnvBase):
         next_obs, _, member = self.dynamics_model.sample(
             obs, action, member, propagation=propagation, generator=self._gen
         )
+        next_obs, reward, terminated = self._task_step(obs, action, next_obs, done)
+        return next_obs, reward, terminated, member
+
+    def nominal_step(
+        self, obs: Tensor, action: Tensor, done: Tensor | None = None
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """One step of the elites' mean prediction with its ensemble disagreement.
+
+        The deterministic counterpart of :meth:`step_tensors` used by the planner's
+        disagreement penalty (see :meth:`DynamicsModel.elite_mean_step`).
+
+        Args:
+            obs (Tensor): `[..., o]`.
+            action (Tensor): `[..., a]` (clamped to the action bounds).
+            done (Tensor, optional): bool `[...]`, rows already terminated.
+
+        Returns:
+            ``(next_obs [..., o], reward [...], terminated bool [...], disagreement [...])``;
+            terminated rows keep ``obs`` and get reward 0 and disagreement 0.
+        """
+        action = torch.maximum(torch.minimum(action, self.action_high), self.action_low)
+        next_obs, _, disagreement = self.dynamics_model.elite_mean_step(obs, action)
+        next_obs, reward, terminated = self._task_step(obs, action, next_obs, done)
+        if done is not None:
+            disagreement = torch.where(done.to(torch.bool), 0.0, disagreement)
+        return next_obs, reward, terminated, disagreement
+
+    def _task_step(
+        self, obs: Tensor, action: Tensor, next_obs: Tensor, done: Tensor | None
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        # The task's reward/termination; rows already done are absorbing (obs kept, reward 0).
         reward = self.task.reward(obs, action, next_obs)
         terminated = self.task.termination(obs, action, next_obs)
         if done is not None:
@@ -162,7 +193,7 @@ class ModelEnv(ModelBasedEnvBase):
             next_obs = torch.where(done.unsqueeze(-1), obs, next_obs)
             reward = torch.where(done, torch.zeros_like(reward), reward)
             terminated = terminated | done
-        return next_obs, reward, terminated, member
+        return next_obs, reward, terminated
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs = tensordict.get("observation")

@@ -351,6 +351,12 @@ class DynamicsModel(nn.Module):
         log_var[order] = log_var_p[slot, pos]
         return mean, log_var
 
+    def _precision(self, device: torch.device) -> contextlib.AbstractContextManager:
+        # Without a sample_dtype, open no autocast region: a caller's own autocast applies.
+        if self.sample_dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast(device.type, dtype=self.sample_dtype)
+
     @torch.no_grad()
     def sample(
         self,
@@ -399,13 +405,7 @@ class DynamicsModel(nn.Module):
                 f"member must have the leading shape of obs {tuple(batch)}, got "
                 f"{tuple(member.shape)}."
             )
-        # Without a sample_dtype, open no autocast region: a caller's own autocast applies.
-        precision = (
-            contextlib.nullcontext()
-            if self.sample_dtype is None
-            else torch.autocast(x.device.type, dtype=self.sample_dtype)
-        )
-        with precision:
+        with self._precision(x.device):
             if propagation == "expectation":
                 mean, log_var = self.ensemble(x, self.elite_indices)
             else:
@@ -422,6 +422,37 @@ class DynamicsModel(nn.Module):
         next_obs = (flat_obs + out[:, : self.obs_dim]).reshape(obs.shape)
         reward = out[:, self.obs_dim].reshape(batch) if self.learn_reward else None
         return next_obs, reward, member
+
+    @torch.no_grad()
+    def elite_mean_step(self, obs: Tensor, action: Tensor) -> tuple[Tensor, Tensor | None, Tensor]:
+        """The elites' mixture-mean prediction and their disagreement, without sampling.
+
+        Every elite member evaluates every row (cost ``E_elite x N`` rows), so the spread of
+        their means - the epistemic uncertainty of the step - comes with the prediction.
+
+        Args:
+            obs (Tensor): `[..., o]`.
+            action (Tensor): `[..., a]`, same leading dims.
+
+        Returns:
+            ``(next_obs [..., o], reward [...] or None, disagreement [...])``: the mean of the
+            elite members' means, and ``sqrt(mean_j Var_e[mu_e,j])`` over the ``o``
+            next-observation dims in *normalised target units* (per-dim training std), so one
+            number is comparable across dims and tasks (about 0 inside the data, order 1 far
+            from it).
+        """
+        self._check_pair(obs, action)
+        batch = obs.shape[:-1]
+        flat_obs = obs.reshape(-1, self.obs_dim)
+        x = self._norm_inputs(flat_obs, action.reshape(-1, self.action_dim))
+        with self._precision(x.device):
+            member_mean, _ = self.ensemble(x, self.elite_indices)  # [E_el, N, out]
+        member_mean = member_mean.float()
+        spread = member_mean[..., : self.obs_dim].var(dim=0, correction=0).mean(dim=-1)
+        out = member_mean.mean(0) * self.target_std + self.target_mean
+        next_obs = (flat_obs + out[:, : self.obs_dim]).reshape(obs.shape)
+        reward = out[:, self.obs_dim].reshape(batch) if self.learn_reward else None
+        return next_obs, reward, spread.sqrt().reshape(batch)
 
     def as_tensordict_module(
         self,

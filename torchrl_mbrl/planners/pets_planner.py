@@ -14,7 +14,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Bounded
 from torchrl.modules.planners import MPCPlannerBase
 
-from torchrl_mbrl.planners.objectives import ParticleObjective
+from torchrl_mbrl.planners.objectives import ParticleObjective, sanitize_scores
 from torchrl_mbrl.planners.optimizers import CEMOptimizer, ICEMOptimizer, OptimResult
 
 if TYPE_CHECKING:
@@ -43,6 +43,14 @@ class PETSPlanner(MPCPlannerBase):
     The candidate score is the ``objective`` over particle returns; ``"mean"`` is PETS
     (risk-neutral). ``"mean_std"``, ``"cvar"``, ``"worst"`` and ``epistemic_coef`` are
     explicit risk/exploration choices (see :class:`~torchrl_mbrl.planners.ParticleObjective`).
+    ``disagreement_coef > 0`` is another explicit choice, not part of PETS: each candidate
+    also propagates one deterministic *nominal* trajectory (the elites' mean prediction,
+    every elite on every row: ``E_elite x N`` extra rows per step, ``num_candidates`` rather
+    than ``num_candidates x num_particles``), and its score loses ``disagreement_coef`` times
+    the sum over the horizon of the elites' next-state disagreement along it
+    (:meth:`DynamicsModel.elite_mean_step`, normalised units). That keeps plans where the
+    model has data, which matters when the reward cannot tell surviving candidates apart
+    (e.g. InvertedPendulum's constant alive bonus) and the model is wrong off the data.
     Non-finite returns rank last; the emitted action is always finite and inside the bounds.
 
     Warm start: the solution of the previous call, shifted one step (last step reset to the
@@ -78,6 +86,9 @@ class PETSPlanner(MPCPlannerBase):
         epistemic_coef (float): coefficient of the ensemble-disagreement term (std across
             members of member-wise mean returns; needs ``"tsinf"``): ``< 0`` penalty,
             ``> 0`` bonus, ``0`` (default) none.
+        disagreement_coef (float): weight (``>= 0``) of the nominal trajectory's summed
+            next-state disagreement subtracted from each candidate's score; 0 (default)
+            disables it and its extra model rows.
         init_std (float): initial proposal std in units of half the action range.
         min_std (float): floor of the proposal std (same units).
         return_mode (str, optional): ``"mean"`` or ``"best"``; default ``"mean"`` for CEM
@@ -95,8 +106,9 @@ class PETSPlanner(MPCPlannerBase):
 
     Attributes:
         last_info (dict): about the last call: ``plan_time_s``, ``num_evaluated``
-            (candidates scored per batch row), ``model_rows`` (particle-steps pushed through
-            the model), ``best_score``, ``elite_score_mean``, ``proposal_std``.
+            (candidates scored per batch row), ``model_rows`` (rows pushed through the
+            model: particle-steps, plus ``E_elite`` per nominal step), ``best_score``,
+            ``elite_score_mean``, ``proposal_std``.
         total_model_rows (int): particle-steps since construction (a model-call budget).
 
     Examples:
@@ -136,6 +148,7 @@ class PETSPlanner(MPCPlannerBase):
         risk_coef: float = 1.0,
         cvar_level: float = 0.1,
         epistemic_coef: float = 0.0,
+        disagreement_coef: float = 0.0,
         init_std: float = 0.5,
         min_std: float = 0.05,
         return_mode: str | None = None,
@@ -177,6 +190,14 @@ class PETSPlanner(MPCPlannerBase):
                 "epistemic_coef != 0 compares the returns of particles that keep different "
                 "ensemble members; it needs propagation='tsinf'."
             )
+        if not (math.isfinite(disagreement_coef) and disagreement_coef >= 0.0):
+            raise ValueError(f"disagreement_coef must be finite and >= 0, got {disagreement_coef}.")
+        if disagreement_coef > 0.0 and not hasattr(model_env, "nominal_step"):
+            raise ValueError(
+                "disagreement_coef > 0 needs model_env.nominal_step(obs, action, done) "
+                "(torchrl_mbrl.envs.ModelEnv provides it)."
+            )
+        self.disagreement_coef = float(disagreement_coef)
         self.planning_horizon = int(planning_horizon)
         self.optim_steps = int(optim_steps)
         self.num_candidates = int(num_candidates)
@@ -259,6 +280,7 @@ class PETSPlanner(MPCPlannerBase):
             risk_coef=self.objective.risk_coef,
             cvar_level=self.objective.cvar_level,
             epistemic_coef=self.objective.epistemic_coef,
+            disagreement_coef=self.disagreement_coef,
             init_std=opt.init_std,
             min_std=opt.min_std,
             return_mode=opt.return_mode,
@@ -324,6 +346,14 @@ class PETSPlanner(MPCPlannerBase):
             ``(returns [B, N, P], members [P])``: float32 returns and the starting member of
             each particle (TS∞: its member for the whole horizon).
         """
+        returns, members, _ = self._rollout(obs, actions, with_disagreement=False)
+        return returns, members
+
+    def _rollout(
+        self, obs: torch.Tensor, actions: torch.Tensor, with_disagreement: bool
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        # particle_returns plus, with ``with_disagreement``, the summed disagreement [B, N]
+        # along each candidate's nominal (elite-mean) trajectory.
         b, n, h, a = actions.shape
         p = self.num_particles
         rows = b * n * p
@@ -332,6 +362,11 @@ class PETSPlanner(MPCPlannerBase):
         done = torch.zeros(rows, dtype=torch.bool, device=obs.device)
         returns = torch.zeros(rows, dtype=torch.float32, device=obs.device)
         act = actions.to(self.obs_dtype)
+        penalty = None
+        if with_disagreement:
+            nominal = obs[:, None, :].expand(b, n, obs.shape[-1]).reshape(b * n, -1)
+            nominal_done = torch.zeros(b * n, dtype=torch.bool, device=obs.device)
+            penalty = torch.zeros(b * n, dtype=torch.float32, device=obs.device)
         with self._autocast():
             for t in range(h):
                 step_action = act[:, :, None, t, :].expand(b, n, p, a).reshape(rows, a)
@@ -343,8 +378,22 @@ class PETSPlanner(MPCPlannerBase):
                 returns = returns + torch.where(done, torch.zeros_like(reward), reward)
                 done = done | terminated.reshape(rows).to(torch.bool)
                 state = state.to(self.obs_dtype)
+                if penalty is not None:
+                    nominal, _, term, spread = self.env.nominal_step(
+                        nominal, act[:, :, t, :].reshape(b * n, a), nominal_done
+                    )
+                    penalty = penalty + spread.reshape(b * n).float()
+                    nominal_done = nominal_done | term.reshape(b * n).to(torch.bool)
+                    nominal = nominal.to(self.obs_dtype)
         self.total_model_rows += rows * h
-        return returns.view(b, n, p), particle_members
+        if penalty is not None:
+            self.total_model_rows += b * n * h * self._num_elites()
+            penalty = penalty.view(b, n)
+        return returns.view(b, n, p), particle_members, penalty
+
+    def _num_elites(self) -> int:
+        elites = getattr(getattr(self.env, "dynamics_model", None), "elite_indices", None)
+        return 1 if elites is None else int(elites.numel())
 
     def _autocast(self) -> contextlib.AbstractContextManager:
         if self.autocast_dtype is None:
@@ -359,8 +408,12 @@ class PETSPlanner(MPCPlannerBase):
 
     def _score_fn(self, obs: torch.Tensor):
         def score(u: torch.Tensor) -> torch.Tensor:
-            returns, members = self.particle_returns(obs, self.to_env_units(u))
-            return self.objective(returns, members if self.objective.needs_members else None)
+            with_disagreement = self.disagreement_coef > 0.0
+            returns, members, penalty = self._rollout(obs, self.to_env_units(u), with_disagreement)
+            score = self.objective(returns, members if self.objective.needs_members else None)
+            if penalty is not None:
+                score = sanitize_scores(score - self.disagreement_coef * penalty)
+            return score
 
         return score
 

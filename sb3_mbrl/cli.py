@@ -155,6 +155,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model-hidden", type=int, nargs="+", default=None, help="e.g. 200 200 200")
     p.add_argument("--model-max-epochs", type=int, default=None)
     p.add_argument("--net-arch", type=int, nargs="+", default=None, help="SAC actor/critic widths")
+    p.add_argument(
+        "--target-entropy",
+        default=None,
+        help="SAC's target_entropy: a float or 'auto' (SB3's default, -dim(action))",
+    )
     p.add_argument("--device", default="auto")
     p.add_argument("--verbose", type=int, default=0)
     p.add_argument("--progress", action="store_true", help="show SB3's progress bar")
@@ -176,6 +181,9 @@ def make_agent(args: argparse.Namespace, env: Any, tensorboard_log: str | None =
         kwargs["learning_starts"] = args.learning_starts
     if args.net_arch:
         kwargs["policy_kwargs"] = dict(net_arch=list(args.net_arch))
+    if args.target_entropy is not None:
+        te = args.target_entropy
+        kwargs["target_entropy"] = te if te == "auto" else float(te)
     if args.algo == "sac":
         return SAC("MlpPolicy", env, **kwargs)
     if args.rollout_schedule is not None:

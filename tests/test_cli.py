@@ -39,11 +39,12 @@ def test_flags_reach_the_agent(tmp_path):
     out = tmp_path / "run"
     argv = ["--env", "Pendulum-v1", "--episodes", "1", "--out", str(out), "--max-episode-steps",
             "3", "--optimizer", "icem", "--objective", "cvar", "--cvar-level", "0.25",
-            "--propagation", "ts1", "--no-save", *TINY_FLAGS]
+            "--propagation", "ts1", "--disagreement-coef", "0.5", "--no-save", *TINY_FLAGS]
     assert cli_main(argv) == 0
     planner = json.loads((out / "config.json").read_text())["planner"]
     assert planner["optimizer"] == "icem" and planner["objective"] == "cvar"
     assert planner["cvar_level"] == 0.25 and planner["propagation"] == "ts1"
+    assert planner["disagreement_coef"] == 0.5
     assert not (out / "model.pt").exists()
 
 

@@ -280,7 +280,7 @@ class TestCLI:
             "--gradient-steps", "1", "--learning-starts", "100", "--batch-size", "32",
             "--rollout-schedule", "1", "--rollout-batch-size", "32", "--model-train-freq", "100",
             "--num-members", "2", "--num-elites", "1", "--model-hidden", "8",
-            "--model-max-epochs", "2", "--net-arch", "8",
+            "--model-max-epochs", "2", "--net-arch", "8", "--target-entropy", "-0.05",
         ]  # fmt: skip
         assert main(argv) == 0
         for name in ("config.json", "progress.csv", "progress.json", "learning_curve.png"):
@@ -290,7 +290,8 @@ class TestCLI:
         assert [r["env_steps"] for r in rows] == [0, 100, 200]
         assert all(np.isfinite(r["return"]) for r in rows)
         assert "model_holdout_nll" in rows[-1] and "model_rollout_length" in rows[-1]
-        assert isinstance(MBPO.load(out / "model.zip"), MBPO)
+        loaded = MBPO.load(out / "model.zip")
+        assert isinstance(loaded, MBPO) and loaded.target_entropy == pytest.approx(-0.05)
 
 
 def test_vec_normalize_env_runs() -> None:

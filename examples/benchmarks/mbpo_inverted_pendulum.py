@@ -37,6 +37,18 @@ VARIANTS = {
     ],
     "sac_same_g": ["--algo", "sac", "--gradient-steps", G, "--learning-starts", "500", *NET],
     "sac_default": ["--algo", "sac"],
+    # MBPO's published InvertedPendulum configuration sets SAC's target entropy to -0.05
+    # (SB3's "auto" is -dim(A) = -1); the SAC baseline gets the same value.
+    "mbpo_te": [
+        "--algo", "mbpo", "--gradient-steps", G, "--learning-starts", "500",
+        "--rollout-schedule", "1", "--rollout-batch-size", "5000", "--model-train-freq", "250",
+        "--model-hidden", "200", "200", "200", "--model-max-epochs", "50", *NET,
+        "--target-entropy", "-0.05",
+    ],
+    "sac_same_g_te": [
+        "--algo", "sac", "--gradient-steps", G, "--learning-starts", "500", *NET,
+        "--target-entropy", "-0.05",
+    ],
     # EXTENSION, not original MBPO: 5-step branches cut where the ensemble disagrees
     "mbpo_disagreement": [
         "--algo", "mbpo", "--gradient-steps", G, "--learning-starts", "500",

@@ -48,9 +48,9 @@ class PETSPlanner(MPCPlannerBase):
     every elite on every row: ``E_elite x N`` extra rows per step, ``num_candidates`` rather
     than ``num_candidates x num_particles``), and its score loses ``disagreement_coef`` times
     the sum over the horizon of the elites' next-state disagreement along it
-    (:meth:`DynamicsModel.elite_mean_step`, normalised units). That keeps plans where the
-    model has data, which matters when the reward cannot tell surviving candidates apart
-    (e.g. InvertedPendulum's constant alive bonus) and the model is wrong off the data.
+    (:meth:`DynamicsModel.elite_mean_step`, normalised units): a preference for plans that
+    stay where the model has data. (Measured on InvertedPendulum-v5, whose rail failures are
+    a planning problem, it did not help: ``examples/benchmarks/results/pets_returns.md``.)
     Non-finite returns rank last; the emitted action is always finite and inside the bounds.
 
     Warm start: the solution of the previous call, shifted one step (last step reset to the
@@ -109,7 +109,8 @@ class PETSPlanner(MPCPlannerBase):
             (candidates scored per batch row), ``model_rows`` (rows pushed through the
             model: particle-steps, plus ``E_elite`` per nominal step), ``best_score``,
             ``elite_score_mean``, ``proposal_std``.
-        total_model_rows (int): particle-steps since construction (a model-call budget).
+        total_model_rows (int): model rows (as in ``model_rows``) since construction (a
+            model-call budget).
 
     Examples:
         >>> from tensordict import TensorDict

@@ -99,6 +99,16 @@ class TestPILCORun:
         assert isinstance(agent.gp, GPDynamics)
 
 
+    def test_adam_optimizer_lowers_the_expected_cost(self) -> None:
+        # Same random rollout and GP as the L-BFGS default; 15 Adam steps at the default
+        # learning rate take J from 39.84 to about 38.9 (with 0 steps it stays 39.84).
+        agent = PILCO("Pendulum-v1", seed=0, optimizer="adam", opt_iters=15, num_basis=5,
+                      progress=False, gp_kwargs={"fit_iters": 10})
+        row = agent.learn(1)[-1]
+        assert row["predicted_cost"] < row["initial_cost"] - 0.5, row
+        assert agent.config["optimizer"] == "adam"
+
+
 class TestPILCOErrors:
     def test_discrete_actions_fail_early(self) -> None:
         setup = get_setup("Pendulum-v1")

@@ -45,6 +45,14 @@ VARIANTS = {
         "--model-hidden", "200", "200", "200", "--model-max-epochs", "50", *NET,
         "--target-entropy", "-0.05",
     ],
+    # ... and 100,000 one-step branches per refit with a 250-step epoch (the model pool
+    # holds the latest refit's branches only), as in that configuration
+    "mbpo_paper": [
+        "--algo", "mbpo", "--gradient-steps", G, "--learning-starts", "500",
+        "--rollout-schedule", "1", "--rollout-batch-size", "100000", "--model-train-freq", "250",
+        "--epoch-length", "250", "--model-hidden", "200", "200", "200",
+        "--model-max-epochs", "50", *NET, "--target-entropy", "-0.05",
+    ],
     "sac_same_g_te": [
         "--algo", "sac", "--gradient-steps", G, "--learning-starts", "500", *NET,
         "--target-entropy", "-0.05",

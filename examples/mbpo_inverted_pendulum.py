@@ -25,12 +25,16 @@ if __name__ == "__main__":
     model = MBPO(
         "MlpPolicy",
         env,
-        rollout_schedule=1,  # one-step branches (a strong setting in the MBPO paper)
-        rollout_batch_size=5000,  # branches started every model_train_freq env steps
+        # the MBPO paper's InvertedPendulum configuration:
+        rollout_schedule=1,  # one-step branches
+        rollout_batch_size=100_000,  # branches started every model_train_freq env steps
         model_train_freq=250,
+        epoch_length=250,  # the model pool keeps the latest refit's branches
         real_ratio=0.05,  # 5% real data in every SAC minibatch, 95% model data
         gradient_steps=10,  # SAC updates per env step
         learning_starts=500,
+        target_entropy=-0.05,  # SAC's entropy target (SB3's "auto" would be -1)
+        policy_kwargs=dict(net_arch=[64, 64]),  # the recorded benchmark's nets
         ensemble_kwargs=dict(hidden_sizes=(200, 200, 200), trainer_kwargs=dict(max_epochs=50)),
         seed=args.seed,
         verbose=1,

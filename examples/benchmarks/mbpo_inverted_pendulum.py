@@ -1,17 +1,20 @@
 """MBPO vs SAC on InvertedPendulum-v5 at 3,000 env steps.
 
 Variants (same seeds, same env steps, same evaluation: 5 deterministic episodes every 500
-steps on a separately seeded env):
+steps on a separately seeded env). Default set:
 
-- ``mbpo``: MBPO, 10 SAC updates per env step ([64, 64] actor/critic), rollout length 1,
-  5,000 branches every 250
-  steps, 95 % model data per minibatch;
-- ``sac_same_g``: SAC with MBPO's ``gradient_steps=10``, ``learning_starts=500`` and
-  [64, 64] nets (the high update-to-data baseline);
-- ``sac_default``: SB3 SAC defaults (1 update per step, ``learning_starts=100``);
-- ``mbpo_disagreement`` (only with ``--variants``): the off-by-default EXTENSION, not original
-  MBPO: 5-step branches that also stop where the ensemble's epistemic/aleatoric variance
-  ratio exceeds 1.
+- ``mbpo_paper``: MBPO with the MBPO paper's InvertedPendulum configuration - 10 SAC updates
+  per env step, 500 random steps, rollout length 1, 100,000 branches every 250 steps (the
+  pool holds the latest refit's), 95 % model data per minibatch, SAC target entropy -0.05 -
+  except [64, 64] actor/critic nets and a 3 x 200 ensemble capped at 50 epochs per fit;
+- ``sac_same_g_te``: SAC with the same ``gradient_steps=10``, ``learning_starts=500``,
+  [64, 64] nets and target entropy -0.05 (the high update-to-data baseline);
+- ``sac_default``: SB3 SAC defaults (1 update per step, ``learning_starts=100``).
+
+With ``--variants``: ``mbpo`` / ``sac_same_g`` (the first recorded runs: 5,000 branches and
+SB3's automatic target entropy), ``mbpo_te`` (``mbpo`` with target entropy -0.05), and
+``mbpo_disagreement``, the off-by-default EXTENSION, not original MBPO: 5-step branches that
+also stop where the ensemble's epistemic/aleatoric variance ratio exceeds 1.
 
 Run:  python examples/benchmarks/mbpo_inverted_pendulum.py --seeds 0 1 2 --out runs/bench_ip
 Writes ``results.json`` under ``--out`` and prints a markdown table.
@@ -65,7 +68,7 @@ VARIANTS = {
         "--rollout-disagreement-threshold", "1.0", *NET,
     ],
 }  # fmt: skip
-DEFAULT_VARIANTS = ["mbpo", "sac_same_g", "sac_default"]
+DEFAULT_VARIANTS = ["mbpo_paper", "sac_same_g_te", "sac_default"]
 
 if __name__ == "__main__":
     p = argparse.ArgumentParser()

@@ -56,7 +56,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         trainer_kwargs=dict(holdout_ratio=0.1, patience=25, max_epochs=600),
     ),
     "Pendulum-v1": dict(
-        num_members=5, num_elites=5, hidden_sizes=(200, 200), planning_horizon=15,
+        # horizon 25, not 15: measured (2026-12-14, 1 thread) mean return over episodes 6-10
+        # of -188.6 / -119.6 / -193.2 on seeds 0/1/2 vs -197.8 / -123.2 / -200.6 at 15 (the
+        # swing-ups from near the bottom gain most); 1.7x the model rows per action
+        num_members=5, num_elites=5, hidden_sizes=(200, 200), planning_horizon=25,
         optim_steps=4, num_candidates=100, top_k=10, num_particles=5, episodes=10,
     ),
     "InvertedPendulum-v5": dict(

@@ -68,6 +68,42 @@ class TestGaussianEnsemble:
         sub_mean, _ = model(x[[2, 0]], members=torch.tensor([2, 0]))
         torch.testing.assert_close(sub_mean, mean[[2, 0]])
 
+    def test_autocast_inference_uses_cached_low_precision_weights(self) -> None:
+        ens = GaussianEnsemble(3, 2, num_members=4, hidden_sizes=(32, 32), seed=0,
+                               prior_scale=0.5)
+        x = torch.randn(4, 50, 3)
+        members = torch.tensor([2, 0])
+        with torch.no_grad():
+            ref_mean, ref_var = ens(x[:2], members)
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                mean, log_var = ens(x[:2], members)
+        assert mean.dtype == torch.float32 and log_var.dtype == torch.float32
+        torch.testing.assert_close(mean, ref_mean, atol=0.05, rtol=0.05)
+        torch.testing.assert_close(log_var, ref_var, atol=0.05, rtol=0.05)
+        # An optimiser step changes the weights in place: the bf16 copy must follow.
+        opt = torch.optim.SGD(ens.parameters(), lr=1.0)
+        opt.zero_grad()
+        ens(x)[0].sum().backward()
+        opt.step()
+        with torch.no_grad():
+            new_ref, _ = ens(x[:2], members)
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                new_mean, _ = ens(x[:2], members)
+        assert (new_ref - ref_mean).abs().max() > 0.5  # the step moved the outputs
+        torch.testing.assert_close(new_mean, new_ref, atol=0.05, rtol=0.05)
+        # ... and so must load_state_dict.
+        other = GaussianEnsemble(3, 2, num_members=4, hidden_sizes=(32, 32), seed=1,
+                                 prior_scale=0.5)
+        ens.load_state_dict(other.state_dict())
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+            loaded, _ = ens(x[:2], members)
+            expected, _ = other(x[:2], members)
+        torch.testing.assert_close(loaded, expected)
+        # With autograd on, autocast's own path runs (gradients reach the fp32 weights).
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            ens(x)[0].float().sum().backward()
+        assert ens.layers[0].weight.grad is not None
+
     def test_wrong_shapes_raise(self) -> None:
         model = GaussianEnsemble(3, 2, num_members=4, hidden_sizes=(8,), seed=0)
         with pytest.raises(ValueError, match="in_features=3"):

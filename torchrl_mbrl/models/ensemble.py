@@ -266,6 +266,9 @@ class GaussianEnsemble(nn.Module):
         self.register_buffer(
             "elite_indices", torch.arange(num_members, dtype=torch.long, device=device)
         )
+        # (key, layers, prior): every member's weights cast once to an autocast dtype, reused
+        # until a parameter changes (see _low_precision_params).
+        self._cast_cache: tuple[Any, list, list | None] | None = None
 
     # ------------------------------------------------------------------------------------
     def _expand_input(self, x: Tensor, num: int) -> Tensor:
@@ -300,21 +303,62 @@ class GaussianEnsemble(nn.Module):
         """
         num = self.num_members if members is None else int(members.shape[0])
         x = self._expand_input(x, num)
+        low = self._inference_autocast_dtype(x)
+        if low is not None:
+            # Inference under autocast: run the network in the autocast dtype with weights cast
+            # once and cached, instead of autocast re-casting (and the GEMM re-broadcasting)
+            # them at every call; outputs come back in float32.
+            with torch.autocast(x.device.type, enabled=False):
+                layers, prior = self._low_precision_params(low)
+                mean, log_var = self._forward_members(x.to(low), members, layers, prior)
+            return mean.float(), log_var.float()
+        layers = [(layer.weight, layer.bias) for layer in self.layers]
+        prior = (
+            [(layer.weight, layer.bias) for layer in self.prior_layers]
+            if self.prior_layers is not None
+            else None
+        )
+        return self._forward_members(x, members, layers, prior)
+
+    def _inference_autocast_dtype(self, x: Tensor) -> torch.dtype | None:
+        # The dtype of an enclosing autocast region, when there is no autograd to serve.
+        if torch.is_grad_enabled() or not torch.is_autocast_enabled(x.device.type):
+            return None
+        dtype = torch.get_autocast_dtype(x.device.type)
+        return dtype if dtype != x.dtype else None
+
+    def _low_precision_params(
+        self, dtype: torch.dtype
+    ) -> tuple[list[tuple[Tensor, Tensor]], list[tuple[Tensor, Tensor]] | None]:
+        # Every member's weights in ``dtype``; rebuilt whenever a parameter or buffer was
+        # modified in place (optimiser steps and load_state_dict bump ``_version``).
+        tensors = [t for layer in self.layers for t in (layer.weight, layer.bias)]
+        if self.prior_layers is not None:
+            tensors += [t for layer in self.prior_layers for t in (layer.weight, layer.bias)]
+        key = (dtype, tensors[0].device, tuple((id(t), t._version) for t in tensors))
+        if self._cast_cache is None or self._cast_cache[0] != key:
+            with torch.no_grad():
+                layers = [(layer.weight.to(dtype), layer.bias.to(dtype)) for layer in self.layers]
+                prior = (
+                    [(layer.weight.to(dtype), layer.bias.to(dtype)) for layer in self.prior_layers]
+                    if self.prior_layers is not None
+                    else None
+                )
+            self._cast_cache = (key, layers, prior)
+        return self._cast_cache[1], self._cast_cache[2]
+
+    def _forward_members(
+        self,
+        x: Tensor,
+        members: Tensor | None,
+        layers: list[tuple[Tensor, Tensor]],
+        prior: list[tuple[Tensor, Tensor]] | None,
+    ) -> tuple[Tensor, Tensor]:
         if members is not None:
             # Gather the chosen members' weights once, not once per row chunk.
-            layers = [(layer.weight[members], layer.bias[members]) for layer in self.layers]
-            prior = (
-                [(layer.weight[members], layer.bias[members]) for layer in self.prior_layers]
-                if self.prior_layers is not None
-                else None
-            )
-        else:
-            layers = [(layer.weight, layer.bias) for layer in self.layers]
-            prior = (
-                [(layer.weight, layer.bias) for layer in self.prior_layers]
-                if self.prior_layers is not None
-                else None
-            )
+            layers = [(w[members], b[members]) for w, b in layers]
+            prior = [(w[members], b[members]) for w, b in prior] if prior is not None else None
+        num = x.shape[0]
         chunk = self.inference_chunk_rows
         rows = x.shape[1]
         if torch.is_grad_enabled() or chunk <= 0 or rows <= chunk:

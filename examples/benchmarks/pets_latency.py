@@ -90,7 +90,8 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--variants", default="fp32,bf16,compile,torchrl_cem",
                    help="comma list of fp32, bf16, compile, compile_bf16, torchrl_cem; a "
-                        "'_nochunk' suffix turns off the ensemble's row chunking")
+                        "'_nochunk' suffix turns off the ensemble's row chunking, '_nocache' "
+                        "(before it) the cached bf16 weights")
     p.add_argument("--candidates", type=int, default=REF["num_candidates"])
     p.add_argument("--particles", type=int, default=REF["num_particles"])
     p.add_argument("--out", default=None, help="write a markdown results file here")
@@ -126,6 +127,11 @@ def main() -> None:
         model.ensemble.forward = orig_forward
         model.ensemble.inference_chunk_rows = 0 if variant.endswith("_nochunk") else orig_chunk
         note = "ensemble row chunking off" if variant.endswith("_nochunk") else ""
+        # "_nocache": autocast re-casts the weights at every call (no cached bf16 copy)
+        model.ensemble.__dict__.pop("_inference_autocast_dtype", None)
+        if "_nocache" in variant:
+            model.ensemble._inference_autocast_dtype = lambda x: None
+            note = ", ".join(filter(None, [note, "no cached low-precision weights"]))
         if variant == "torchrl_cem":
             planner = CEMPlanner(menv, settings["planning_horizon"], settings["optim_steps"],
                                  settings["num_candidates"], settings["top_k"])

@@ -306,8 +306,8 @@ class GaussianEnsemble(nn.Module):
         low = self._inference_autocast_dtype(x)
         if low is not None:
             # Inference under autocast: run the network in the autocast dtype with weights cast
-            # once and cached, instead of autocast re-casting (and the GEMM re-broadcasting)
-            # them at every call; outputs come back in float32.
+            # once and cached, instead of autocast re-casting them at every call; outputs come
+            # back in float32.
             with torch.autocast(x.device.type, enabled=False):
                 layers, prior = self._low_precision_params(low)
                 mean, log_var = self._forward_members(x.to(low), members, layers, prior)

@@ -300,6 +300,10 @@ class GaussianEnsemble(nn.Module):
         Returns:
             ``(mean, log_var)``, each `[E, B, out]` (or `[E', B, out]`). For a deterministic
             ensemble ``log_var`` is ``-inf``.
+
+        Under ``torch.autocast`` with autograd off (planning), the network runs in the
+        autocast dtype on a cached low-precision copy of the weights (rebuilt after any
+        in-place parameter change) and both outputs are float32.
         """
         num = self.num_members if members is None else int(members.shape[0])
         x = self._expand_input(x, num)

@@ -61,6 +61,7 @@ def main() -> None:
     p.add_argument("--candidates", type=int, default=100)
     p.add_argument("--elites", type=int, default=10)
     p.add_argument("--particles", type=int, default=5)
+    p.add_argument("--optimizer", choices=("cem", "icem"), default="cem")
     p.add_argument("--wx", type=float, default=0.0, help="centring weight (changed objective)")
     p.add_argument("--wv", type=float, default=0.0, help="cart-speed weight (changed objective)")
     p.add_argument("--seed", type=int, default=0)
@@ -94,6 +95,7 @@ def main() -> None:
         num_candidates=args.candidates,
         top_k=args.elites,
         num_particles=args.particles,
+        optimizer=args.optimizer,
         seed=args.seed,
     )
     env = gym.make(ENV_ID)
@@ -107,7 +109,8 @@ def main() -> None:
         if terminated or truncated:
             break
     print(
-        f"horizon {args.horizon}, {args.candidates} candidates x {args.particles} particles, "
+        f"{args.optimizer}, horizon {args.horizon}, {args.candidates} candidates x "
+        f"{args.particles} particles, "
         f"{args.iters} iterations, wx {args.wx}, wv {args.wv}: return {ret:.0f} "
         f"({len(xs)} steps), cart x in [{min(xs):.2f}, {max(xs):.2f}], last obs {np.round(o, 3)}"
     )

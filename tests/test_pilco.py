@@ -98,7 +98,6 @@ class TestPILCORun:
         assert rows[-1]["trial"] == 1 and math.isfinite(rows[-1]["predicted_cost"])
         assert isinstance(agent.gp, GPDynamics)
 
-
     def test_adam_optimizer_lowers_the_expected_cost(self) -> None:
         # Same random rollout and GP as the L-BFGS default; 15 Adam steps at the default
         # learning rate take J from 39.84 to about 38.9 (with 0 steps it stays 39.84).

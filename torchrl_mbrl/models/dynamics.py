@@ -418,9 +418,7 @@ class DynamicsModel(nn.Module):
         else:
             noise = torch.randn(mean.shape, generator=g, device=mean.device, dtype=mean.dtype)
             out = mean + torch.exp(0.5 * log_var) * noise
-        out = out * self.target_std + self.target_mean
-        next_obs = (flat_obs + out[:, : self.obs_dim]).reshape(obs.shape)
-        reward = out[:, self.obs_dim].reshape(batch) if self.learn_reward else None
+        next_obs, reward = self._denormalise(flat_obs, out, obs.shape)
         return next_obs, reward, member
 
     @torch.no_grad()
@@ -449,10 +447,17 @@ class DynamicsModel(nn.Module):
             member_mean, _ = self.ensemble(x, self.elite_indices)  # [E_el, N, out]
         member_mean = member_mean.float()
         spread = member_mean[..., : self.obs_dim].var(dim=0, correction=0).mean(dim=-1)
-        out = member_mean.mean(0) * self.target_std + self.target_mean
-        next_obs = (flat_obs + out[:, : self.obs_dim]).reshape(obs.shape)
-        reward = out[:, self.obs_dim].reshape(batch) if self.learn_reward else None
+        next_obs, reward = self._denormalise(flat_obs, member_mean.mean(0), obs.shape)
         return next_obs, reward, spread.sqrt().reshape(batch)
+
+    def _denormalise(
+        self, flat_obs: Tensor, out: Tensor, shape: torch.Size
+    ) -> tuple[Tensor, Tensor | None]:
+        # Normalised targets `[N, out]` -> (next_obs `shape`, reward `shape[:-1]` or None).
+        out = out * self.target_std + self.target_mean
+        next_obs = (flat_obs + out[:, : self.obs_dim]).reshape(shape)
+        reward = out[:, self.obs_dim].reshape(shape[:-1]) if self.learn_reward else None
+        return next_obs, reward
 
     def as_tensordict_module(
         self,

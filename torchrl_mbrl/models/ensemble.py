@@ -316,13 +316,19 @@ class GaussianEnsemble(nn.Module):
                 layers, prior = self._low_precision_params(low)
                 mean, log_var = self._forward_members(x.to(low), members, layers, prior)
             return mean.float(), log_var.float()
+        return self._forward_members(x, members, *self._layer_params())
+
+    def _layer_params(
+        self,
+    ) -> tuple[list[tuple[Tensor, Tensor]], list[tuple[Tensor, Tensor]] | None]:
+        # (weight, bias) of every layer, and of every randomized-prior layer (or None).
         layers = [(layer.weight, layer.bias) for layer in self.layers]
         prior = (
             [(layer.weight, layer.bias) for layer in self.prior_layers]
             if self.prior_layers is not None
             else None
         )
-        return self._forward_members(x, members, layers, prior)
+        return layers, prior
 
     def _inference_autocast_dtype(self, x: Tensor) -> torch.dtype | None:
         # The dtype of an enclosing autocast region, when there is no autograd to serve.
@@ -336,19 +342,16 @@ class GaussianEnsemble(nn.Module):
     ) -> tuple[list[tuple[Tensor, Tensor]], list[tuple[Tensor, Tensor]] | None]:
         # Every member's weights in ``dtype``; rebuilt whenever a parameter or buffer was
         # modified in place (optimiser steps and load_state_dict bump ``_version``).
-        tensors = [t for layer in self.layers for t in (layer.weight, layer.bias)]
-        if self.prior_layers is not None:
-            tensors += [t for layer in self.prior_layers for t in (layer.weight, layer.bias)]
+        layers, prior = self._layer_params()
+        tensors = [t for pair in layers + (prior or []) for t in pair]
         key = (dtype, tensors[0].device, tuple((id(t), t._version) for t in tensors))
         if self._cast_cache is None or self._cast_cache[0] != key:
-            with torch.no_grad():
-                layers = [(layer.weight.to(dtype), layer.bias.to(dtype)) for layer in self.layers]
-                prior = (
-                    [(layer.weight.to(dtype), layer.bias.to(dtype)) for layer in self.prior_layers]
-                    if self.prior_layers is not None
-                    else None
-                )
-            self._cast_cache = (key, layers, prior)
+
+            def cast(group: list[tuple[Tensor, Tensor]]) -> list[tuple[Tensor, Tensor]]:
+                with torch.no_grad():
+                    return [(w.to(dtype), b.to(dtype)) for w, b in group]
+
+            self._cast_cache = (key, cast(layers), cast(prior) if prior is not None else None)
         return self._cast_cache[1], self._cast_cache[2]
 
     def _forward_members(

@@ -307,11 +307,7 @@ class PETSPlanner(MPCPlannerBase):
     # -- scoring -----------------------------------------------------------------------------
     def _initial_members(self, n_rows: int) -> torch.Tensor:
         """Member id per particle row for ``n_rows = B * N * P`` rows (and ``[P]`` ids)."""
-        dyn = getattr(self.env, "dynamics_model", None)
-        elites = getattr(dyn, "elite_indices", None)
-        if elites is None:
-            elites = torch.zeros(1, dtype=torch.long)
-        elites = elites.to(self._device or "cpu", torch.long)
+        elites = self._elite_ids()
         # Even split of each candidate's particles over the elites, rotated by a random
         # offset per call; every candidate gets the same split (common random numbers).
         offset = int(torch.randint(elites.numel(), (1,), generator=self.generator).item())
@@ -388,13 +384,16 @@ class PETSPlanner(MPCPlannerBase):
                     nominal = nominal.to(self.obs_dtype)
         self.total_model_rows += rows * h
         if penalty is not None:
-            self.total_model_rows += b * n * h * self._num_elites()
+            self.total_model_rows += b * n * h * self._elite_ids().numel()
             penalty = penalty.view(b, n)
         return returns.view(b, n, p), particle_members, penalty
 
-    def _num_elites(self) -> int:
+    def _elite_ids(self) -> torch.Tensor:
+        # The model's elite member ids (long [E_elite]); [0] for an env without an ensemble.
         elites = getattr(getattr(self.env, "dynamics_model", None), "elite_indices", None)
-        return 1 if elites is None else int(elites.numel())
+        if elites is None:
+            elites = torch.zeros(1, dtype=torch.long)
+        return elites.to(self._device or "cpu", torch.long)
 
     def _autocast(self) -> contextlib.AbstractContextManager:
         if self.autocast_dtype is None:

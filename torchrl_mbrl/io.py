@@ -1,0 +1,188 @@
+"""Files that never destroy the last good copy and never run code on load.
+
+Every file this project writes goes through :func:`atomic_write` (a temp file in the same
+directory, flushed, fsynced and renamed over the target, so a failing write leaves the
+previous copy intact). Agent files are written by :func:`save_checkpoint`, which tags them
+with the algorithm (``kind``) and the package version, and read by :func:`load_checkpoint`,
+which always uses ``torch.load(..., weights_only=True)``: a crafted file with a pickle payload
+is refused instead of executed. Arrays must be stored as tensors, everything else as plain
+containers (dict, list, tuple, str, int, float, bool, None).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import pickle
+import tempfile
+import zipfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import IO, Any
+
+import torch
+
+__all__ = [
+    "CheckpointError",
+    "atomic_open",
+    "atomic_write",
+    "check_writable",
+    "load_checkpoint",
+    "save_checkpoint",
+]
+
+_FORMAT_KEY = "__torchrl_mbrl__"
+
+
+def _package_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("torchrl-mbrl")
+    except Exception:  # pragma: no cover - not installed as a distribution
+        return "unknown"
+
+
+class CheckpointError(RuntimeError):
+    """A file could not be loaded: truncated, corrupt, unsafe, or another algorithm's."""
+
+
+@contextlib.contextmanager
+def atomic_open(path: str | os.PathLike[str], mode: str = "w", **kwargs: Any) -> Iterator[IO]:
+    """Open a temp file beside ``path``; on a clean exit it is fsynced and renamed to ``path``.
+
+    On any error the temp file is removed and ``path`` keeps its previous content.
+
+    Args:
+        path (str or Path): the final file.
+        mode (str): ``"w"`` (text) or ``"wb"`` (binary).
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> p = pathlib.Path(tempfile.mkdtemp()) / "a.txt"
+        >>> with atomic_open(p) as f:
+        ...     _ = f.write("hello")
+        >>> p.read_text()
+        'hello'
+    """
+    if mode not in ("w", "wb"):
+        raise ValueError(f"atomic_open supports mode 'w' or 'wb', got {mode!r}")
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, mode, **kwargs) as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write(path: str | os.PathLike[str], data: str | bytes) -> Path:
+    """Write ``data`` (text or bytes) to ``path`` atomically (see :func:`atomic_open`)."""
+    with atomic_open(path, "wb" if isinstance(data, bytes) else "w") as f:
+        f.write(data)
+    return Path(path)
+
+
+def check_writable(directory: str | os.PathLike[str]) -> None:
+    """Raise ``OSError`` naming ``directory`` unless a file can be created and removed in it."""
+    directory = Path(directory)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".write_check.", dir=directory)
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as err:
+        raise OSError(
+            err.errno, f"run directory {str(directory)!r} is not writable ({err.strerror})"
+        ) from err
+
+
+def save_checkpoint(state: dict[str, Any], path: str | os.PathLike[str], *, kind: str) -> Path:
+    """Save ``state`` with ``torch.save``, atomically, tagged with ``kind`` and the version.
+
+    ``state`` must hold only tensors and plain containers, so that :func:`load_checkpoint`
+    can read it with ``weights_only=True``; this is checked before anything is written.
+
+    Args:
+        state (dict): the payload.
+        path (str or Path): the file.
+
+    Keyword Args:
+        kind (str): what the file is (``"pets"``, ``"pilco"``, ``"dynamics_model"``, ...).
+    """
+    payload = dict(state)
+    payload[_FORMAT_KEY] = {"kind": kind, "version": _package_version()}
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    try:  # refuse to write what could not be read back safely
+        torch.load(io.BytesIO(buf.getvalue()), map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:
+        raise TypeError(
+            f"{kind} state holds an object that weights_only loading refuses; store arrays as "
+            f"tensors and the rest as plain containers ({err})"
+        ) from err
+    return atomic_write(path, buf.getvalue())
+
+
+def load_checkpoint(
+    path: str | os.PathLike[str],
+    *,
+    kind: str,
+    loader: str | None = None,
+    map_location: str | torch.device = "cpu",
+) -> dict[str, Any]:
+    """Load a file written by :func:`save_checkpoint`, never unpickling arbitrary objects.
+
+    Args:
+        path (str or Path): the file.
+
+    Keyword Args:
+        kind (str): the kind expected; another kind raises :class:`CheckpointError` naming the
+            right loader.
+        loader (str, optional): how to name this loader in messages (e.g. ``"PETS.load"``).
+        map_location: passed to ``torch.load``.
+
+    Raises:
+        FileNotFoundError: no such file.
+        CheckpointError: truncated/corrupt, unsafe (holds code), or another kind's file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no such file: {str(path)!r}")
+    size = path.stat().st_size
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as err:
+        raise CheckpointError(
+            f"{str(path)!r} holds objects that safe loading refuses (it may run code): it was "
+            f"not written by this project's save(), or was tampered with ({err})"
+        ) from err
+    except (RuntimeError, OSError, EOFError, zipfile.BadZipFile) as err:
+        raise CheckpointError(
+            f"{str(path)!r} is truncated or corrupt ({size} bytes; torch.load: {err})"
+        ) from err
+    meta = state.get(_FORMAT_KEY) if isinstance(state, dict) else None
+    if not isinstance(meta, dict):
+        raise CheckpointError(
+            f"{str(path)!r} is not a torchrl_mbrl checkpoint (no {_FORMAT_KEY!r} header)"
+        )
+    if meta.get("kind") != kind:
+        hint = _LOADERS.get(str(meta.get("kind")), "its own loader")
+        raise CheckpointError(
+            f"{str(path)!r} is a {meta.get('kind')} file (saved by torchrl_mbrl "
+            f"{meta.get('version')}), not a {kind} file: use {hint}"
+            + (f" instead of {loader}" if loader else "")
+        )
+    return state
+
+
+_LOADERS = {
+    "pets": "PETS.load",
+    "pilco": "PILCO.load",
+    "dynamics_model": "DynamicsModel.load",
+}

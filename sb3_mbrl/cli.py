@@ -3,13 +3,19 @@
 The run directory holds what every ``mbrl train`` run writes (``config.json``,
 ``progress.csv``/``progress.json`` with one row per evaluation: ``env_steps``, ``return``,
 ``return_std``, ...; ``learning_curve.png``) plus SB3's own logs (``sb3/progress.csv`` and
-stdout) and the final agent (``model.zip``).
+stdout), the agent (``model.zip``, saved at every evaluation, so a crashed run keeps its last
+checkpoint) and ``summary.json`` at the end. The agent and the summary are written atomically
+(temp file + rename: a failing write leaves the previous copy), and every evaluation first
+checks that the run directory is still writable, so a dead directory stops the run there and
+not after all the training.
 """
 
 from __future__ import annotations
 
 import argparse
+import io
 import json
+import os
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -25,7 +31,25 @@ from stable_baselines3.common.monitor import Monitor
 
 from sb3_mbrl.mbpo import MBPO
 
-__all__ = ["EvalRowsCallback", "build_parser", "cli_main"]
+__all__ = ["EvalRowsCallback", "build_parser", "cli_main", "save_agent"]
+
+
+def save_agent(agent: BaseAlgorithm, path: str | os.PathLike[str]) -> Path:
+    """
+    Save an SB3 agent (MBPO or SAC) to ``path`` atomically.
+
+    The zip is built in memory, then written to a temp file beside ``path`` and renamed, so a
+    failing write leaves the previous file loadable.
+
+    :param agent: The agent
+    :param path: The zip file
+    :return: ``path``
+    """
+    from torchrl_mbrl.io import atomic_write
+
+    buf = io.BytesIO()
+    agent.save(buf)
+    return atomic_write(path, buf.getvalue())
 
 
 class EvalRowsCallback(BaseCallback):
@@ -34,14 +58,20 @@ class EvalRowsCallback(BaseCallback):
     ``n_eval_episodes`` deterministic episodes and log a row to a ``RunLogger``.
 
     Rows: ``env_steps``, ``return`` (mean), ``return_std``, ``return_min``, ``return_max``,
-    ``train_time_s`` (wall-clock spent in ``learn`` outside evaluations) and the latest
-    ``model/*`` values MBPO logged (prefixed ``model_``).
+    ``train_time_s`` (wall-clock spent in ``learn`` outside evaluations), the latest
+    ``model/*`` values MBPO logged (prefixed ``model_``) and, with ``on_nonfinite="drop"``,
+    ``nonfinite_dropped``.
+
+    With ``checkpoint_path``, each evaluation first checks that its directory is writable
+    (raising ``OSError`` at once when it is not) and, after the row, saves the agent there
+    atomically.
 
     :param eval_env: Env to evaluate on (separate from the training env)
     :param run_logger: A :class:`torchrl_mbrl.experiment.RunLogger`
     :param eval_freq: Env steps between evaluations
     :param n_eval_episodes: Episodes per evaluation
     :param plot: Redraw the learning curve after each row
+    :param checkpoint_path: Save the agent here at every evaluation (default: no checkpoint)
     """
 
     def __init__(
@@ -52,8 +82,10 @@ class EvalRowsCallback(BaseCallback):
         n_eval_episodes: int = 5,
         plot: bool = True,
         verbose: int = 0,
+        checkpoint_path: str | os.PathLike[str] | None = None,
     ) -> None:
         super().__init__(verbose)
+        self.checkpoint_path = None if checkpoint_path is None else Path(checkpoint_path)
         self.eval_env = eval_env
         self.run_logger = run_logger
         self.eval_freq = int(eval_freq)
@@ -87,7 +119,18 @@ class EvalRowsCallback(BaseCallback):
             self.evaluate()
 
     def evaluate(self) -> dict[str, Any]:
-        """Evaluate now and log the row; :return: the row"""
+        """Evaluate now, log the row and save the checkpoint; :return: the row"""
+        if self.checkpoint_path is not None:
+            from torchrl_mbrl.io import check_writable
+
+            try:
+                check_writable(self.checkpoint_path.parent)
+            except OSError as err:
+                raise OSError(
+                    err.errno,
+                    f"{err.strerror}, found at the evaluation at env step {self.num_timesteps}; "
+                    "the run stops here",
+                ) from err
         returns, _ = evaluate_policy(
             self.model,
             self.eval_env,
@@ -106,9 +149,13 @@ class EvalRowsCallback(BaseCallback):
         }
         for key, value in getattr(self.model, "model_stats", {}).items():
             row["model_" + key] = value
+        if getattr(self.model, "on_nonfinite", None) == "drop":
+            row["nonfinite_dropped"] = int(self.model.nonfinite_dropped)
         self.run_logger.log(row)
         if self.plot:
             self.run_logger.plot(band=("return_min", "return_max"))
+        if self.checkpoint_path is not None:
+            save_agent(self.model, self.checkpoint_path)
         self._last_steps = self.num_timesteps
         if self.verbose:
             print(f"[eval] env_steps={row['env_steps']} return={row['return']:.1f}")
@@ -160,6 +207,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="SAC's target_entropy: a float or 'auto' (SB3's default, -dim(action))",
     )
+    p.add_argument(
+        "--on-nonfinite",
+        choices=("raise", "drop"),
+        default="raise",
+        help="MBPO: a real transition with NaN/inf stops the run (raise) or is dropped and "
+        "counted (drop)",
+    )
     p.add_argument("--device", default="auto")
     p.add_argument("--verbose", type=int, default=0)
     p.add_argument("--progress", action="store_true", help="show SB3's progress bar")
@@ -185,7 +239,10 @@ def make_agent(args: argparse.Namespace, env: Any, tensorboard_log: str | None =
         te = args.target_entropy
         kwargs["target_entropy"] = te if te == "auto" else float(te)
     if args.algo == "sac":
+        if args.on_nonfinite != "raise":
+            raise ValueError("--on-nonfinite drop applies to MBPO only (--algo mbpo).")
         return SAC("MlpPolicy", env, **kwargs)
+    kwargs["on_nonfinite"] = args.on_nonfinite
     if args.rollout_schedule is not None:
         rs = args.rollout_schedule
         kwargs["rollout_schedule"] = rs[0] if len(rs) == 1 else tuple(rs)
@@ -221,6 +278,7 @@ def cli_main(argv: Sequence[str] | None = None) -> int:
 
     from torchrl_mbrl.envs import make_env
     from torchrl_mbrl.experiment import RunLogger
+    from torchrl_mbrl.io import atomic_write
 
     args = build_parser().parse_args(list(argv) if argv is not None else None)
     out = Path(args.out or f"runs/{args.algo}_{args.env.replace('/', '_')}_s{args.seed}")
@@ -234,10 +292,17 @@ def cli_main(argv: Sequence[str] | None = None) -> int:
     eval_env = Monitor(make_env(args.env, seed=args.seed + 10_000))
     agent: BaseAlgorithm = make_agent(args, env)
     agent.set_logger(configure(str(out / "sb3"), ["stdout", "csv"] if args.verbose else ["csv"]))
-    callback = EvalRowsCallback(eval_env, run, args.eval_freq, args.eval_episodes, verbose=1)
+    callback = EvalRowsCallback(
+        eval_env,
+        run,
+        args.eval_freq,
+        args.eval_episodes,
+        verbose=1,
+        checkpoint_path=out / "model.zip",
+    )
     start = time.perf_counter()
+    # the callback's last evaluation (at the end of learn) saves the final model.zip
     agent.learn(args.steps, callback=callback, progress_bar=args.progress)
-    agent.save(out / "model.zip")
     summary = {
         "env_steps": int(agent.num_timesteps),
         "final_return": run.rows[-1]["return"],
@@ -245,6 +310,6 @@ def cli_main(argv: Sequence[str] | None = None) -> int:
         "wall_time_s": round(time.perf_counter() - start, 1),
         "train_time_s": round(callback.train_time_s, 1),
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    atomic_write(out / "summary.json", json.dumps(summary, indent=2))
     print(json.dumps(summary))
     return 0

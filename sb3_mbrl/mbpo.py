@@ -3,10 +3,18 @@
 from __future__ import annotations
 
 import dataclasses
+import io
+import json
 import math
 import numbers
+import os
+import pathlib
+import pickle
 import time
-from collections.abc import Callable, Mapping
+import warnings
+import zipfile
+import zlib
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any, TypeVar
 
 import gymnasium as gym
@@ -95,6 +103,12 @@ class MBPO(SAC):
         exceeds this value; the transition is not stored. The schedule's length stays the cap
     :param dynamics_model_class: Class of the dynamics model (default
         :class:`torchrl_mbrl.models.DynamicsModel`; same constructor/``fit``/``sample`` contract)
+    :param on_nonfinite: What a real transition with a NaN/inf observation, next observation
+        (the ``terminal_observation`` at episode ends), reward or action does, checked when it
+        is collected, before SB3 stores it: ``"raise"`` (default) stops with a
+        :class:`torchrl_mbrl.checks.NonFiniteError` naming the env id, the env step and the
+        field; ``"drop"`` drops it, counted under ``rollout/nonfinite_dropped`` (with several
+        envs, the whole VecEnv step is dropped: SB3 buffers store one row per env per step)
     :param learning_rate: SAC learning rate (default 3e-4)
     :param buffer_size: Real replay buffer size (default 1_000_000)
     :param learning_starts: Random-action steps before SAC updates and the first model fit
@@ -131,6 +145,7 @@ class MBPO(SAC):
         model_fit_kwargs: dict[str, Any] | None = None,
         rollout_disagreement_threshold: float | None = None,
         dynamics_model_class: type | None = None,
+        on_nonfinite: str = "raise",
         learning_rate: float | Schedule = 3e-4,
         buffer_size: int = 1_000_000,
         learning_starts: int = 100,
@@ -178,6 +193,11 @@ class MBPO(SAC):
         self.model_fit_kwargs = dict(model_fit_kwargs or {})
         self.rollout_disagreement_threshold = rollout_disagreement_threshold
         self.dynamics_model_class = dynamics_model_class
+        if on_nonfinite not in ("raise", "drop"):
+            raise ValueError(f"on_nonfinite must be 'raise' or 'drop', got {on_nonfinite!r}.")
+        self.on_nonfinite = on_nonfinite
+        self.nonfinite_dropped = 0  # real transitions dropped (on_nonfinite="drop")
+        self.nonfinite_actions_replaced = 0
         self._env_id: str | None = None
         self._last_model_train_step: int | None = None
         self._num_model_fits = 0
@@ -466,6 +486,109 @@ class MBPO(SAC):
         pred = self.dynamics_model.predict(obs, action)
         return (pred.epistemic_var / pred.aleatoric_var.clamp_min(1e-12)).mean(dim=-1)
 
+    # --- real transitions: NaN stopped where it enters ---------------------------------------
+    def _store_transition(
+        self,
+        replay_buffer: ReplayBuffer,
+        buffer_action: np.ndarray,
+        new_obs: np.ndarray | dict[str, np.ndarray],
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        """
+        Check every real transition before SB3 stores it (see ``on_nonfinite``).
+
+        Checked per env: ``obs`` (what the policy acted on), ``action`` (buffer scale),
+        ``reward`` and ``next_obs`` (``infos[i]["terminal_observation"]`` at an episode end),
+        all unnormalised, as stored. The step named in errors is :attr:`num_timesteps` after
+        this step (for one env: the 1-based count of env steps).
+        """
+        from torchrl_mbrl.checks import check_transition, is_finite
+
+        vec_norm = self._vec_normalize_env
+        if vec_norm is not None:
+            obs, next_obs = self._last_original_obs, vec_norm.get_original_obs()
+            reward_ = vec_norm.get_original_reward()
+        else:
+            obs, next_obs, reward_ = self._last_obs, new_obs, reward
+        terminal: dict[int, Any] = {}
+        for i, done in enumerate(dones):
+            if done and infos[i].get("terminal_observation") is not None:
+                term = infos[i]["terminal_observation"]
+                terminal[i] = term if vec_norm is None else vec_norm.unnormalize_obs(term)
+        live = [i for i in range(len(dones)) if i not in terminal]
+        if (  # one vectorised check; the per-env loop below only runs to name the culprit
+            is_finite(obs)
+            and is_finite(buffer_action)
+            and is_finite(reward_)
+            and is_finite(_rows(next_obs, live))
+            and all(is_finite(t) for t in terminal.values())
+        ):
+            super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
+            return
+        name = self._env_id or "env"
+        for i in range(len(dones)):
+            fields: dict[str, Any] = {
+                "obs": _rows(obs, i),
+                "action": buffer_action[i],
+                "reward": reward_[i],
+            }
+            if i in terminal:
+                fields["next_obs (infos['terminal_observation'])"] = terminal[i]
+            else:
+                fields["next_obs"] = _rows(next_obs, i)
+            if not check_transition(
+                env_id=name if len(dones) == 1 else f"{name} (env {i} of {len(dones)})",
+                step=self.num_timesteps,
+                on_nonfinite=self.on_nonfinite,  # type: ignore[arg-type]
+                **fields,
+            ):
+                break
+        # on_nonfinite="drop": store nothing from this VecEnv step, move on as SB3 would
+        if self.nonfinite_dropped == 0:
+            warnings.warn(
+                f"{name}: dropped a non-finite real transition at env step {self.num_timesteps} "
+                "(on_nonfinite='drop'); drops are counted under rollout/nonfinite_dropped.",
+                stacklevel=2,
+            )
+        self.nonfinite_dropped += len(dones)
+        self.logger.record("rollout/nonfinite_dropped", self.nonfinite_dropped)
+        self._last_obs = new_obs  # type: ignore[assignment]
+        if vec_norm is not None:
+            self._last_original_obs = next_obs
+
+    def _sample_action(
+        self,
+        learning_starts: int,
+        action_noise: Any = None,
+        n_envs: int = 1,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        action, buffer_action = super()._sample_action(learning_starts, action_noise, n_envs)
+        if self.on_nonfinite == "drop":
+            # After a dropped non-finite observation the policy's action is NaN too; the env
+            # gets a uniform random action instead (as before learning_starts), counted.
+            bad = ~np.isfinite(buffer_action.reshape(n_envs, -1)).all(axis=1)
+            if bool(bad.any()):
+                random = np.stack([self.action_space.sample() for _ in range(int(bad.sum()))])
+                action, buffer_action = action.copy(), buffer_action.copy()
+                action[bad] = random
+                buffer_action[bad] = self.policy.scale_action(random)
+                self.nonfinite_actions_replaced += int(bad.sum())
+                self.logger.record(
+                    "rollout/nonfinite_actions_replaced", self.nonfinite_actions_replaced
+                )
+        return action, buffer_action
+
+    def dump_logs(self) -> None:
+        """Write SB3's rollout/time logs, plus the non-finite drop counts under ``drop``."""
+        if self.on_nonfinite == "drop":
+            self.logger.record("rollout/nonfinite_dropped", self.nonfinite_dropped)
+            self.logger.record(
+                "rollout/nonfinite_actions_replaced", self.nonfinite_actions_replaced
+            )
+        super().dump_logs()
+
     # --- save / load -----------------------------------------------------------------------
     def _dynamics_optimizer_name(self) -> str | None:
         model = self.__dict__.get("dynamics_model")
@@ -524,8 +647,370 @@ class MBPO(SAC):
             )
         super().set_parameters(dict(params), exact_match=exact_match, device=device)
 
+    # --- atomic save, checked load, safe dynamics-model files --------------------------------
+    def save(
+        self,
+        path: str | os.PathLike[str] | io.BufferedIOBase,
+        exclude: Iterable[str] | None = None,
+        include: Iterable[str] | None = None,
+    ) -> None:
+        """
+        Save the agent to a zip file, atomically (see SB3's ``save``).
+
+        The zip is built in memory and written to a temp file beside ``path``, then renamed:
+        a failing write (disk full, a dead run directory) leaves the previous file loadable.
+        Besides SB3's entries the zip holds ``dynamics_model_config.json``, the plain
+        constructor arguments that :meth:`load_dynamics_model` needs to rebuild the model
+        without unpickling anything.
+
+        :param path: Where to save (``.zip`` is appended when there is no suffix), or a
+            writable file object
+        :param exclude: Parameters to exclude in addition to the default ones
+        :param include: Parameters that might be excluded but should be included anyway
+        """
+        from torchrl_mbrl.io import atomic_write
+
+        buf = io.BytesIO()
+        super().save(buf, exclude=exclude, include=include)
+        with zipfile.ZipFile(buf, mode="a") as archive:
+            archive.writestr(_DYNAMICS_CONFIG_ENTRY, json.dumps(self._dynamics_config_or_reason()))
+        if isinstance(path, (str, os.PathLike)):
+            target = pathlib.Path(path)
+            if target.suffix == "":
+                target = target.with_name(target.name + ".zip")  # as SB3 names it
+            target.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write(target, buf.getvalue())
+        else:
+            path.write(buf.getvalue())
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfMBPO],
+        path: str | os.PathLike[str] | io.BufferedIOBase,
+        env: GymEnv | str | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfMBPO:
+        """
+        Load an agent saved by :meth:`save` (see SB3's ``load``).
+
+        Warning: like every SB3 zip, the file's ``data`` entry is unpickled and can run code:
+        load only files you trust. For the dynamics model alone, :meth:`load_dynamics_model`
+        never unpickles.
+
+        The file is checked first, so that a truncated or corrupt zip, a PETS/PILCO
+        checkpoint or a zip with missing entries is refused with a message naming the problem
+        (:class:`torchrl_mbrl.io.CheckpointError`).
+
+        :param path: The zip file (``.zip`` may be left out) or a file object
+        :param env: The env to run the agent on: a gym env, a VecEnv, or an id (built with
+            :func:`torchrl_mbrl.envs.make_env`, as the constructor does)
+        :param device: Device to load the agent on
+        :param custom_objects: Objects to use instead of the stored ones (see SB3)
+        :param print_system_info: Print the saved and current system info
+        :param force_reset: Reset the env before training
+        :param kwargs: Attributes to change on the loaded agent
+        :return: The loaded agent
+        """
+        if isinstance(env, str):
+            from torchrl_mbrl.envs import make_env
+
+            env = make_env(env)
+        if isinstance(path, (str, os.PathLike)):
+            path = _existing_zip_path(path)
+            _check_agent_zip(path)
+        return super().load(
+            path,
+            env=env,
+            device=device,
+            custom_objects=custom_objects,
+            print_system_info=print_system_info,
+            force_reset=force_reset,
+            **kwargs,
+        )
+
+    def _dynamics_config(self) -> dict[str, Any]:
+        """Plain-data constructor arguments of :attr:`dynamics_model` (raises ``TypeError``)."""
+        model = self.dynamics_model
+        kwargs = dict(self.ensemble_kwargs)
+        task = kwargs.pop("task", self._task)
+        cls = type(model)
+        return {
+            "format": 1,
+            "class": f"{cls.__module__}.{cls.__qualname__}",
+            "obs_dim": int(self.obs_dim),
+            "action_dim": int(self.action_dim),
+            "num_members": int(self.num_members),
+            "num_elites": int(self.num_elites),
+            "learn_reward": True,
+            "seed": int(getattr(model, "seed", 0 if self.seed is None else self.seed)),
+            "task": None if task is None else str(task.env_id),
+            "kwargs": _plain(kwargs, "ensemble_kwargs"),
+        }
+
+    def _dynamics_config_or_reason(self) -> dict[str, Any]:
+        try:
+            return self._dynamics_config()
+        except TypeError as err:
+            return {"unsupported": str(err)}
+
+    def save_dynamics_model(self, path: str | os.PathLike[str]) -> pathlib.Path:
+        """
+        Save :attr:`dynamics_model` to a file that loads without unpickling anything.
+
+        The file (``torchrl_mbrl.io.save_checkpoint``, kind ``"mbpo_dynamics"``) holds the
+        model's ``state_dict``, its optimiser's state and the plain constructor arguments;
+        :meth:`load_dynamics_model` reads it with ``torch.load(..., weights_only=True)``.
+
+        :param path: The file (conventionally ``.pt``), written atomically
+        :return: The path written
+        """
+        from torchrl_mbrl.io import save_checkpoint
+
+        state: dict[str, Any] = {
+            "config": self._dynamics_config(),
+            "state_dict": self.dynamics_model.state_dict(),
+        }
+        optimizer = getattr(getattr(self.dynamics_model, "trainer", None), "optimizer", None)
+        if isinstance(optimizer, th.optim.Optimizer):
+            state["optimizer"] = optimizer.state_dict()
+        return save_checkpoint(state, path, kind="mbpo_dynamics")
+
+    @staticmethod
+    def load_dynamics_model(
+        path: str | os.PathLike[str],
+        *,
+        device: th.device | str = "cpu",
+        dynamics_model_class: type | None = None,
+    ) -> Any:
+        """
+        Rebuild the dynamics model from a trusted or untrusted file, never unpickling.
+
+        Accepts a file written by :meth:`save_dynamics_model`, or an MBPO zip written by
+        :meth:`save`: of the zip only ``dynamics_model_config.json`` (JSON) and the torch
+        entries ``dynamics_model*.pth`` (``weights_only=True``) are read, never the pickled
+        ``data`` entry. A file holding anything but tensors and plain containers is refused.
+
+        :param path: The ``.pt`` file or the MBPO zip
+        :param device: Device of the rebuilt model (default CPU)
+        :param dynamics_model_class: The class to rebuild, when the agent used a custom
+            ``dynamics_model_class`` (the loader never imports a class named in a file)
+        :return: The model (a :class:`torchrl_mbrl.models.DynamicsModel` by default), with
+            its weights, normalisation statistics, elites and optimiser state
+        """
+        from torchrl_mbrl.io import CheckpointError, load_checkpoint
+
+        path = _existing_zip_path(path)
+        state: dict[str, Any]
+        if _zip_layout(path) in ("agent", "embedded", "other"):
+            state = _read_zip_dynamics(path)
+        else:
+            state = load_checkpoint(path, kind="mbpo_dynamics", loader="MBPO.load_dynamics_model")
+        config = state.get("config")
+        if not isinstance(config, dict) or "unsupported" in config:
+            reason = config.get("unsupported") if isinstance(config, dict) else "missing"
+            raise CheckpointError(
+                f"{str(path)!r} has no plain-data dynamics-model config ({reason}); load the "
+                "agent with MBPO.load (trusted files only) and save_dynamics_model again."
+            )
+        if dynamics_model_class is None:
+            from torchrl_mbrl.models import DynamicsModel
+
+            dynamics_model_class = DynamicsModel
+        expected = f"{dynamics_model_class.__module__}.{dynamics_model_class.__qualname__}"
+        if config["class"] != expected:
+            raise CheckpointError(
+                f"{str(path)!r} holds a {config['class']} model; pass "
+                f"dynamics_model_class={config['class'].rsplit('.', 1)[-1]} to rebuild it "
+                "(the loader never imports classes named in a file)."
+            )
+        task = None
+        if config["task"] is not None:
+            from torchrl_mbrl.envs import get_task
+
+            try:
+                task = get_task(config["task"])
+            except KeyError as err:
+                raise CheckpointError(
+                    f"{str(path)!r} was saved with the Task of {config['task']!r}, which is not "
+                    "registered here: call torchrl_mbrl.envs.register_task first."
+                ) from err
+        model = dynamics_model_class(
+            config["obs_dim"],
+            config["action_dim"],
+            num_members=config["num_members"],
+            num_elites=config["num_elites"],
+            learn_reward=config["learn_reward"],
+            device=device,
+            seed=config["seed"],
+            task=task,
+            **_unplain(config["kwargs"]),
+        )
+        model.load_state_dict(state["state_dict"])
+        optimizer = getattr(getattr(model, "trainer", None), "optimizer", None)
+        if state.get("optimizer") is not None and isinstance(optimizer, th.optim.Optimizer):
+            optimizer.load_state_dict(state["optimizer"])
+        return model
+
 
 # --- helpers ---------------------------------------------------------------------------------
+_DYNAMICS_CONFIG_ENTRY = "dynamics_model_config.json"
+_SB3_ENTRIES = ("data", "policy.pth", "pytorch_variables.pth")
+
+
+def _plain(value: Any, where: str) -> Any:
+    """``value`` as JSON data (tuples -> lists, ``torch.dtype`` tagged); else ``TypeError``."""
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    if isinstance(value, th.dtype):
+        return {"__torch_dtype__": str(value).removeprefix("torch.")}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v, f"{where}[{i}]") for i, v in enumerate(value)]
+    if isinstance(value, Mapping) and all(isinstance(k, str) for k in value):
+        return {k: _plain(v, f"{where}[{k!r}]") for k, v in value.items()}
+    raise TypeError(
+        f"{where} is a {type(value).__name__}, not plain data: the dynamics model's "
+        "constructor arguments cannot be stored safely"
+    )
+
+
+def _unplain(value: Any) -> Any:
+    if isinstance(value, dict):
+        if set(value) == {"__torch_dtype__"}:
+            dtype = getattr(th, str(value["__torch_dtype__"]), None)
+            if not isinstance(dtype, th.dtype):
+                raise ValueError(f"unknown torch dtype {value['__torch_dtype__']!r}")
+            return dtype
+        return {k: _unplain(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_unplain(v) for v in value]
+    return value
+
+
+def _existing_zip_path(path: str | os.PathLike[str]) -> pathlib.Path:
+    """``path``, or ``path.zip`` when only that exists (as SB3's loader resolves it)."""
+    path = pathlib.Path(path)
+    if not path.exists() and path.suffix == "":
+        with_zip = path.with_name(path.name + ".zip")
+        if with_zip.exists():
+            return with_zip
+    if not path.is_file():
+        raise FileNotFoundError(f"no such file: {str(path)!r}")
+    return path
+
+
+def _zip_layout(path: pathlib.Path) -> str:
+    """``"agent"`` (SB3's ``data`` entry), ``"torch"`` (a ``torch.save`` archive), ``"embedded"``
+    (only an archive inside the file was found: the outer zip lost its end, i.e. truncated),
+    ``"other"`` (another zip) or ``"none"`` (not a readable zip)."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            infos = archive.infolist()
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError):
+        return "none"
+    # ZipFile locates the last end-of-archive record; when the file was cut inside one of its
+    # .pth entries (themselves zips), that is the inner archive's, which starts mid-file
+    if infos and min(info.header_offset for info in infos) > 0:
+        return "embedded"
+    names = {info.filename for info in infos}
+    if "data" in names:
+        return "agent"
+    if any(name.endswith("/data.pkl") for name in names):
+        return "torch"
+    return "other"
+
+
+def _torch_archive_message(path: pathlib.Path) -> str:
+    from torchrl_mbrl.io import checkpoint_kind
+
+    found = checkpoint_kind(path)
+    if found is None:
+        return (
+            f"{str(path)!r} is a PyTorch file, not an MBPO zip written by MBPO.save; "
+            "load it with the loader that wrote it."
+        )
+    kind, loader = found
+    name = {"pets": "PETS", "pilco": "PILCO", "mbpo_dynamics": "MBPO dynamics-model"}.get(
+        kind, kind
+    )
+    return f"{str(path)!r} is not an MBPO zip: this is a {name} file, use {loader}."
+
+
+def _check_agent_zip(path: pathlib.Path) -> None:
+    """Raise ``CheckpointError`` naming what is wrong with an agent zip, before SB3 reads it."""
+    from torchrl_mbrl.io import CheckpointError
+
+    size = path.stat().st_size
+    layout = _zip_layout(path)
+    if layout == "torch":
+        raise CheckpointError(_torch_archive_message(path))
+    if layout in ("none", "embedded"):
+        raise CheckpointError(
+            f"{str(path)!r} is truncated or corrupt ({size} bytes): its zip directory is "
+            "missing, so it is not a readable zip archive."
+        )
+    try:
+        with zipfile.ZipFile(path) as archive:
+            names = set(archive.namelist())
+            damaged = archive.testzip()
+            if damaged is not None:
+                raise CheckpointError(
+                    f"{str(path)!r} is truncated or corrupt ({size} bytes): zip entry "
+                    f"{damaged!r} fails its CRC check."
+                )
+            missing = [entry for entry in _SB3_ENTRIES if entry not in names]
+            if not missing and "dynamics_model.pth" not in names:
+                # plain SAC zips lack it too: those get SB3's load and MBPO's own message
+                if "rollout_schedule" in json.loads(archive.read("data").decode()):
+                    missing.append("dynamics_model.pth")
+    except (zipfile.BadZipFile, zlib.error, EOFError, ValueError) as err:
+        raise CheckpointError(
+            f"{str(path)!r} is truncated or corrupt ({size} bytes; reading the zip: {err})."
+        ) from err
+    if missing:
+        raise CheckpointError(
+            f"{str(path)!r} is truncated or corrupt ({size} bytes): zip entry "
+            f"{missing[0]!r} missing (an MBPO zip holds {', '.join(_SB3_ENTRIES)} and "
+            "dynamics_model.pth)."
+        )
+
+
+def _read_zip_dynamics(path: pathlib.Path) -> dict[str, Any]:
+    """The dynamics-model config and tensors of an agent zip; never reads its ``data``."""
+    from torchrl_mbrl.io import CheckpointError
+
+    _check_agent_zip(path)
+    state: dict[str, Any] = {}
+    try:
+        with zipfile.ZipFile(path) as archive:
+            names = set(archive.namelist())
+            if _DYNAMICS_CONFIG_ENTRY not in names:
+                raise CheckpointError(
+                    f"{str(path)!r} has no {_DYNAMICS_CONFIG_ENTRY!r} entry (saved by plain SAC "
+                    "or before it existed); load the agent with MBPO.load (trusted files only) "
+                    "and call save_dynamics_model."
+                )
+            state["config"] = json.loads(archive.read(_DYNAMICS_CONFIG_ENTRY).decode())
+            for key, entry in (
+                ("state_dict", "dynamics_model.pth"),
+                ("optimizer", "dynamics_model.trainer.optimizer.pth"),
+            ):
+                if entry in names:
+                    with archive.open(entry) as f:
+                        state[key] = th.load(
+                            io.BytesIO(f.read()), map_location="cpu", weights_only=True
+                        )
+    except pickle.UnpicklingError as err:
+        raise CheckpointError(
+            f"{str(path)!r} holds objects that safe loading refuses (it may run code) in its "
+            f"dynamics-model entries ({err})"
+        ) from err
+    return state
+
+
 def _check_schedule(schedule: tuple[int, int, int, int] | int) -> tuple[int, int, int, int]:
     if isinstance(schedule, numbers.Integral):
         schedule = (0, 1, int(schedule), int(schedule))
@@ -555,6 +1040,13 @@ def _check_spaces(env: gym.Env | VecEnv) -> None:
         raise ValueError(f"{_FLATTEN_FIX} Got a Dict observation space {obs}.")
     if not isinstance(obs, spaces.Box) or len(obs.shape) != 1:
         raise ValueError(f"MBPO needs a flat Box observation space, got {obs}.")
+
+
+def _rows(x: np.ndarray | dict[str, np.ndarray], index: int | list[int]) -> Any:
+    """Rows ``index`` of a VecEnv batch (each entry of a Dict observation)."""
+    if isinstance(x, dict):
+        return {key: value[index] for key, value in x.items()}
+    return x[index]
 
 
 def _env_id(env: VecEnv) -> str | None:

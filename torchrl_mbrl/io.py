@@ -28,6 +28,7 @@ __all__ = [
     "atomic_open",
     "atomic_write",
     "check_writable",
+    "checkpoint_kind",
     "load_checkpoint",
     "save_checkpoint",
 ]
@@ -185,4 +186,21 @@ _LOADERS = {
     "pets": "PETS.load",
     "pilco": "PILCO.load",
     "dynamics_model": "DynamicsModel.load",
+    "mbpo_dynamics": "MBPO.load_dynamics_model",
 }
+
+
+def checkpoint_kind(path: str | os.PathLike[str]) -> tuple[str, str] | None:
+    """``(kind, loader)`` of a file written by :func:`save_checkpoint`, else ``None``.
+
+    Reads the file with ``weights_only=True`` (never runs code); for other loaders' messages
+    ("this is a PETS file, use PETS.load").
+    """
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception:
+        return None
+    meta = state.get(_FORMAT_KEY) if isinstance(state, dict) else None
+    if not isinstance(meta, dict) or not isinstance(meta.get("kind"), str):
+        return None
+    return meta["kind"], _LOADERS.get(meta["kind"], "its own loader")

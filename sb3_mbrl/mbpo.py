@@ -28,6 +28,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 from stable_baselines3.sac.policies import SACPolicy
 
 from sb3_mbrl.buffers import MixedReplayBuffer
+from torchrl_mbrl.checks import check_transition, is_finite
 
 __all__ = ["MBPO"]
 
@@ -504,8 +505,6 @@ class MBPO(SAC):
         all unnormalised, as stored. The step named in errors is :attr:`num_timesteps` after
         this step (for one env: the 1-based count of env steps).
         """
-        from torchrl_mbrl.checks import check_transition, is_finite
-
         vec_norm = self._vec_normalize_env
         if vec_norm is not None:
             obs, next_obs = self._last_original_obs, vec_norm.get_original_obs()
@@ -517,12 +516,17 @@ class MBPO(SAC):
             if done and infos[i].get("terminal_observation") is not None:
                 term = infos[i]["terminal_observation"]
                 terminal[i] = term if vec_norm is None else vec_norm.unnormalize_obs(term)
-        live = [i for i in range(len(dones)) if i not in terminal]
+        # next_obs rows of ended episodes hold the reset obs: checked as `obs` next step
+        live = (
+            next_obs
+            if not terminal
+            else _rows(next_obs, [i for i in range(len(dones)) if i not in terminal])
+        )
         if (  # one vectorised check; the per-env loop below only runs to name the culprit
             is_finite(obs)
             and is_finite(buffer_action)
             and is_finite(reward_)
-            and is_finite(_rows(next_obs, live))
+            and is_finite(live)
             and all(is_finite(t) for t in terminal.values())
         ):
             super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
@@ -564,6 +568,7 @@ class MBPO(SAC):
         action_noise: Any = None,
         n_envs: int = 1,
     ) -> tuple[np.ndarray, np.ndarray]:
+        """SB3's exploration action; under ``on_nonfinite="drop"`` a non-finite one is replaced."""
         action, buffer_action = super()._sample_action(learning_starts, action_noise, n_envs)
         if self.on_nonfinite == "drop":
             # After a dropped non-finite observation the policy's action is NaN too; the env
@@ -821,14 +826,14 @@ class MBPO(SAC):
 
             dynamics_model_class = DynamicsModel
         expected = f"{dynamics_model_class.__module__}.{dynamics_model_class.__qualname__}"
-        if config["class"] != expected:
+        if config.get("class") != expected:
             raise CheckpointError(
-                f"{str(path)!r} holds a {config['class']} model; pass "
-                f"dynamics_model_class={config['class'].rsplit('.', 1)[-1]} to rebuild it "
+                f"{str(path)!r} holds a {config.get('class')} model; pass "
+                f"dynamics_model_class={str(config.get('class')).rsplit('.', 1)[-1]} to rebuild it "
                 "(the loader never imports classes named in a file)."
             )
         task = None
-        if config["task"] is not None:
+        if config.get("task") is not None:
             from torchrl_mbrl.envs import get_task
 
             try:
@@ -838,18 +843,24 @@ class MBPO(SAC):
                     f"{str(path)!r} was saved with the Task of {config['task']!r}, which is not "
                     "registered here: call torchrl_mbrl.envs.register_task first."
                 ) from err
-        model = dynamics_model_class(
-            config["obs_dim"],
-            config["action_dim"],
-            num_members=config["num_members"],
-            num_elites=config["num_elites"],
-            learn_reward=config["learn_reward"],
-            device=device,
-            seed=config["seed"],
-            task=task,
-            **_unplain(config["kwargs"]),
-        )
-        model.load_state_dict(state["state_dict"])
+        try:
+            model = dynamics_model_class(
+                config["obs_dim"],
+                config["action_dim"],
+                num_members=config["num_members"],
+                num_elites=config["num_elites"],
+                learn_reward=config["learn_reward"],
+                device=device,
+                seed=config["seed"],
+                task=task,
+                **_unplain(config["kwargs"]),
+            )
+            model.load_state_dict(state["state_dict"])
+        except (KeyError, TypeError, ValueError, RuntimeError) as err:
+            raise CheckpointError(
+                f"{str(path)!r}: its dynamics-model config or weights do not fit together "
+                f"({type(err).__name__}: {err})"
+            ) from err
         optimizer = getattr(getattr(model, "trainer", None), "optimizer", None)
         if state.get("optimizer") is not None and isinstance(optimizer, th.optim.Optimizer):
             optimizer.load_state_dict(state["optimizer"])

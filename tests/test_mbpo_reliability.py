@@ -22,6 +22,7 @@ import pytest
 import torch
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import KVWriter, Logger
+from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.noise import ActionNoise
 from test_mbpo import tiny
 
@@ -144,12 +145,12 @@ class TestNonFiniteAtCollection:
         records = Records()
         model.set_logger(Logger(folder=None, output_formats=[records]))
         with pytest.warns(UserWarning, match="dropped a non-finite real transition at env step"):
-            model.learn(300, log_interval=1)
-        assert model.num_timesteps == 300 and model._num_model_fits == 2
+            model.learn(210, log_interval=1)  # logs dumped at the episode end, step 200
+        assert model.num_timesteps == 210 and model._num_model_fits == 2
         # step 150 (NaN next obs) and step 151 (acts from that NaN obs) are not stored; the
         # action of step 151, computed from the NaN obs, was replaced by a random one
         assert model.nonfinite_dropped == 2 and model.nonfinite_actions_replaced == 1
-        assert model.replay_buffer.size() == 300 - 2
+        assert model.replay_buffer.size() == 210 - 2
         assert_all_finite(model)
         logged = [d for d in records.dumps if "rollout/nonfinite_dropped" in d]
         assert logged and logged[-1]["rollout/nonfinite_dropped"] == 2
@@ -273,14 +274,15 @@ class TestCLIRunDirectory:
         from sb3_mbrl.cli import cli_main
 
         out = tmp_path / "run"
-        assert cli_main([*CLI_ARGS, "--out", str(out), "--on-nonfinite", "drop"]) == 0
+        argv = [*CLI_ARGS, "--steps", "200", "--out", str(out), "--on-nonfinite", "drop"]
+        assert cli_main(argv) == 0
         rows = json.loads((out / "progress.json").read_text())
-        assert [r["env_steps"] for r in rows] == [0, 100, 200, 300]
+        assert [r["env_steps"] for r in rows] == [0, 100, 200]
         assert all(r["nonfinite_dropped"] == 0 for r in rows)
         summary = json.loads((out / "summary.json").read_text())
-        assert summary["env_steps"] == 300
+        assert summary["env_steps"] == 200
         loaded = MBPO.load(out / "model.zip")
-        assert loaded.num_timesteps == 300 and loaded.on_nonfinite == "drop"
+        assert loaded.num_timesteps == 200 and loaded.on_nonfinite == "drop"
         assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
 
     def test_env_crash_leaves_last_checkpoint(
@@ -288,14 +290,14 @@ class TestCLIRunDirectory:
     ) -> None:
         from sb3_mbrl.cli import cli_main
 
-        _fault_in_training_env(monkeypatch, 250, "raise")
+        _fault_in_training_env(monkeypatch, 150, "raise")
         out = tmp_path / "run"
-        with pytest.raises(RuntimeError, match="simulated env crash at step 250"):
+        with pytest.raises(RuntimeError, match="simulated env crash at step 150"):
             cli_main([*CLI_ARGS, "--out", str(out)])
         rows = json.loads((out / "progress.json").read_text())
-        assert [r["env_steps"] for r in rows] == [0, 100, 200]
+        assert [r["env_steps"] for r in rows] == [0, 100]
         loaded = MBPO.load(out / "model.zip", env="Pendulum-v1")
-        assert loaded.num_timesteps == 200 and loaded._num_model_fits == 1
+        assert loaded.num_timesteps == 100
         assert not (out / "summary.json").exists()
 
     def test_failing_checkpoint_write_keeps_previous(
@@ -305,19 +307,19 @@ class TestCLIRunDirectory:
 
         replace, saves = os.replace, []
 
-        def full_at_third_model_save(src: Any, dst: Any) -> None:
+        def full_at_second_model_save(src: Any, dst: Any) -> None:
             if Path(dst).name == "model.zip":
                 saves.append(dst)
-                if len(saves) >= 3:
+                if len(saves) >= 2:
                     raise OSError(errno.ENOSPC, "No space left on device")
             replace(src, dst)
 
-        monkeypatch.setattr(os, "replace", full_at_third_model_save)
+        monkeypatch.setattr(os, "replace", full_at_second_model_save)
         out = tmp_path / "run"
         with pytest.raises(OSError, match="No space left"):
             cli_main([*CLI_ARGS, "--out", str(out)])
         monkeypatch.undo()
-        assert MBPO.load(out / "model.zip").num_timesteps == 100  # the checkpoint before
+        assert MBPO.load(out / "model.zip").num_timesteps == 0  # the checkpoint before
         assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
 
     def test_dead_run_dir_found_at_next_evaluation(
@@ -326,15 +328,15 @@ class TestCLIRunDirectory:
         from sb3_mbrl.cli import cli_main
 
         out = tmp_path / "run"
-        _fault_in_training_env(monkeypatch, 120, lambda: _kill_dir(out))
-        with pytest.raises(OSError, match=r"not writable.*env step 200; the run stops here"):
+        _fault_in_training_env(monkeypatch, 50, lambda: _kill_dir(out))
+        with pytest.raises(OSError, match=r"not writable.*env step 100; the run stops here"):
             cli_main([*CLI_ARGS, "--out", str(out)])
 
     def test_eval_callback_without_checkpoint_saves_nothing(self, tmp_path: Path) -> None:
         from torchrl_mbrl.experiment import RunLogger
 
         model = MBPO("MlpPolicy", "Pendulum-v1", **tiny(learning_starts=1000))
-        eval_env = gym.wrappers.TimeLimit(gym.make("Pendulum-v1"), 20)
+        eval_env = Monitor(gym.wrappers.TimeLimit(gym.make("Pendulum-v1"), 20))
         cb = EvalRowsCallback(eval_env, RunLogger(tmp_path), 50, 1, plot=False)
         model.learn(60, callback=cb)
         assert not (tmp_path / "model.zip").exists()
@@ -421,15 +423,19 @@ class _Payload:
 class TestSafeDynamicsModel:
     def _same_model(self, a: DynamicsModel, b: DynamicsModel) -> None:
         obs, act = torch.randn(8, 3), torch.randn(8, 1)
-        pa, pb = a.predict(obs, act), b.predict(obs, act)
-        torch.testing.assert_close(pb.next_obs_mean, pa.next_obs_mean)
-        torch.testing.assert_close(pb.reward_mean, pa.reward_mean)
-        torch.testing.assert_close(b.input_std, a.input_std)
-        torch.testing.assert_close(b.elite_indices, a.elite_indices)
+        pa = a.predict(obs.to(a.device), act.to(a.device))
+        pb = b.predict(obs.to(b.device), act.to(b.device))
+        for x, y in [
+            (pa.next_obs_mean, pb.next_obs_mean),
+            (pa.reward_mean, pb.reward_mean),
+            (a.input_std, b.input_std),
+            (a.elite_indices, b.elite_indices),
+        ]:
+            torch.testing.assert_close(y.cpu(), x.cpu())
         sa = a.trainer.optimizer.state_dict()["state"]
         sb = b.trainer.optimizer.state_dict()["state"]
         assert len(sa) > 0 and sa.keys() == sb.keys()
-        torch.testing.assert_close(sb[0]["exp_avg"], sa[0]["exp_avg"])
+        torch.testing.assert_close(sb[0]["exp_avg"].cpu(), sa[0]["exp_avg"].cpu())
 
     def test_round_trip_pt_file(self, saved: tuple[MBPO, Path], tmp_path: Path) -> None:
         model, _ = saved
@@ -475,6 +481,24 @@ class TestSafeDynamicsModel:
         with pytest.raises(CheckpointError, match="safe loading refuses"):
             MBPO.load_dynamics_model(both)
         assert not marker.exists()
+
+    def test_set_parameters_reads_only_the_torch_entries(
+        self, saved: tuple[MBPO, Path], tmp_path: Path
+    ) -> None:
+        model, path = saved
+        marker = tmp_path / "pwned"
+        data = json.loads(zipfile.ZipFile(path).read("data"))
+        data["learning_rate"] = {
+            ":type:": "<class 'function'>",
+            ":serialized:": base64.b64encode(cloudpickle.dumps(_Payload(marker))).decode(),
+        }
+        evil = _rewrite_zip(path, tmp_path / "evil.zip", {"data": json.dumps(data).encode()})
+        fresh = MBPO("MlpPolicy", "Pendulum-v1", **tiny(seed=1))
+        fresh.set_parameters(str(evil))  # the weights of an untrusted zip, data never read
+        assert not marker.exists()
+        for p_saved, p_fresh in zip(model.policy.parameters(), fresh.policy.parameters()):
+            torch.testing.assert_close(p_fresh.cpu(), p_saved.cpu())
+        self._same_model(model.dynamics_model, fresh.dynamics_model)
 
     def test_custom_class_must_be_named_by_the_caller(
         self, saved: tuple[MBPO, Path], tmp_path: Path

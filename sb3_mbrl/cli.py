@@ -30,6 +30,7 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.monitor import Monitor
 
 from sb3_mbrl.mbpo import MBPO
+from torchrl_mbrl.io import atomic_write, check_writable
 
 __all__ = ["EvalRowsCallback", "build_parser", "cli_main", "save_agent"]
 
@@ -45,8 +46,6 @@ def save_agent(agent: BaseAlgorithm, path: str | os.PathLike[str]) -> Path:
     :param path: The zip file
     :return: ``path``
     """
-    from torchrl_mbrl.io import atomic_write
-
     buf = io.BytesIO()
     agent.save(buf)
     return atomic_write(path, buf.getvalue())
@@ -121,8 +120,6 @@ class EvalRowsCallback(BaseCallback):
     def evaluate(self) -> dict[str, Any]:
         """Evaluate now, log the row and save the checkpoint; :return: the row"""
         if self.checkpoint_path is not None:
-            from torchrl_mbrl.io import check_writable
-
             try:
                 check_writable(self.checkpoint_path.parent)
             except OSError as err:
@@ -278,9 +275,11 @@ def cli_main(argv: Sequence[str] | None = None) -> int:
 
     from torchrl_mbrl.envs import make_env
     from torchrl_mbrl.experiment import RunLogger
-    from torchrl_mbrl.io import atomic_write
 
-    args = build_parser().parse_args(list(argv) if argv is not None else None)
+    parser = build_parser()
+    args = parser.parse_args(list(argv) if argv is not None else None)
+    if args.algo == "sac" and args.on_nonfinite != "raise":
+        parser.error("--on-nonfinite drop applies to MBPO only (--algo mbpo)")
     out = Path(args.out or f"runs/{args.algo}_{args.env.replace('/', '_')}_s{args.seed}")
     config = {"algorithm": args.algo, **vars(args), "out": str(out)}
     run = RunLogger(out, config=config, title=f"{args.algo.upper()} {args.env} seed {args.seed}")

@@ -29,6 +29,13 @@ from stable_baselines3.sac.policies import SACPolicy
 
 from sb3_mbrl.buffers import MixedReplayBuffer
 from torchrl_mbrl.checks import check_transition, is_finite
+from torchrl_mbrl.io import (
+    CheckpointError,
+    atomic_write,
+    checkpoint_kind,
+    load_checkpoint,
+    save_checkpoint,
+)
 
 __all__ = ["MBPO"]
 
@@ -549,6 +556,9 @@ class MBPO(SAC):
                 **fields,
             ):
                 break
+        else:  # every row passes on its own (the batched check saw only reset observations)
+            super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
+            return
         # on_nonfinite="drop": store nothing from this VecEnv step, move on as SB3 would
         if self.nonfinite_dropped == 0:
             warnings.warn(
@@ -673,8 +683,6 @@ class MBPO(SAC):
         :param exclude: Parameters to exclude in addition to the default ones
         :param include: Parameters that might be excluded but should be included anyway
         """
-        from torchrl_mbrl.io import atomic_write
-
         buf = io.BytesIO()
         super().save(buf, exclude=exclude, include=include)
         with zipfile.ZipFile(buf, mode="a") as archive:
@@ -773,8 +781,6 @@ class MBPO(SAC):
         :param path: The file (conventionally ``.pt``), written atomically
         :return: The path written
         """
-        from torchrl_mbrl.io import save_checkpoint
-
         state: dict[str, Any] = {
             "config": self._dynamics_config(),
             "state_dict": self.dynamics_model.state_dict(),
@@ -790,7 +796,7 @@ class MBPO(SAC):
         *,
         device: th.device | str = "cpu",
         dynamics_model_class: type | None = None,
-    ) -> Any:
+    ) -> th.nn.Module:
         """
         Rebuild the dynamics model from a trusted or untrusted file, never unpickling.
 
@@ -806,8 +812,6 @@ class MBPO(SAC):
         :return: The model (a :class:`torchrl_mbrl.models.DynamicsModel` by default), with
             its weights, normalisation statistics, elites and optimiser state
         """
-        from torchrl_mbrl.io import CheckpointError, load_checkpoint
-
         path = _existing_zip_path(path)
         state: dict[str, Any]
         if _zip_layout(path) in ("agent", "embedded", "other"):
@@ -935,8 +939,6 @@ def _zip_layout(path: pathlib.Path) -> str:
 
 
 def _torch_archive_message(path: pathlib.Path) -> str:
-    from torchrl_mbrl.io import checkpoint_kind
-
     found = checkpoint_kind(path)
     if found is None:
         return (
@@ -952,8 +954,6 @@ def _torch_archive_message(path: pathlib.Path) -> str:
 
 def _check_agent_zip(path: pathlib.Path) -> None:
     """Raise ``CheckpointError`` naming what is wrong with an agent zip, before SB3 reads it."""
-    from torchrl_mbrl.io import CheckpointError
-
     size = path.stat().st_size
     layout = _zip_layout(path)
     if layout == "torch":
@@ -991,8 +991,6 @@ def _check_agent_zip(path: pathlib.Path) -> None:
 
 def _read_zip_dynamics(path: pathlib.Path) -> dict[str, Any]:
     """The dynamics-model config and tensors of an agent zip; never reads its ``data``."""
-    from torchrl_mbrl.io import CheckpointError
-
     _check_agent_zip(path)
     state: dict[str, Any] = {}
     try:

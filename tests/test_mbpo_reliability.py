@@ -127,6 +127,22 @@ class TestNonFiniteAtCollection:
         assert model._num_model_fits == (0 if step < 101 else 1)
         assert_all_finite(model)
 
+    def test_non_finite_reset_obs_is_refused_when_acted_on(self) -> None:
+        class NaNSecondReset(gym.Wrapper):
+            resets = 0
+
+            def reset(self, **kwargs: Any) -> Any:
+                obs, info = self.env.reset(**kwargs)
+                self.resets += 1
+                return (np.full_like(obs, np.nan) if self.resets == 2 else obs), info
+
+        env = NaNSecondReset(gym.make("Pendulum-v1", max_episode_steps=20))
+        model = MBPO("MlpPolicy", env, **tiny())
+        # the episode ends at step 20 (its transition is fine); step 21 starts from the NaN
+        with pytest.raises(NonFiniteError, match="non-finite obs at env step 21 "):
+            model.learn(50)
+        assert model.replay_buffer.size() == 20
+
     def test_non_finite_action_is_refused(self) -> None:
         model = MBPO("MlpPolicy", "Pendulum-v1", action_noise=NaNNoiseAt(130), **tiny())
         with pytest.raises(NonFiniteError, match="non-finite action at env step 130 "):

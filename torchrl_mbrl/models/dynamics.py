@@ -13,7 +13,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import torch
 from tensordict.nn import TensorDictModule
@@ -116,6 +116,9 @@ class DynamicsModel(nn.Module):
         >>> next_obs.shape, reward, member.shape
         (torch.Size([4, 20, 3]), None, torch.Size([4, 20]))
     """
+
+    #: The propagation modes :meth:`sample` implements (``ModelEnv`` validates against it).
+    propagations: ClassVar[tuple[str, ...]] = PROPAGATIONS
 
     def __init__(
         self,
@@ -351,11 +354,15 @@ class DynamicsModel(nn.Module):
         log_var[order] = log_var_p[slot, pos]
         return mean, log_var
 
-    def _precision(self, device: torch.device) -> contextlib.AbstractContextManager:
-        # Without a sample_dtype, open no autocast region: a caller's own autocast applies.
-        if self.sample_dtype is None:
+    def _precision(
+        self, device: torch.device, dtype: torch.dtype | None = None
+    ) -> contextlib.AbstractContextManager:
+        # ``dtype`` (a caller's per-call choice) wins over ``sample_dtype``; with neither, open
+        # no autocast region, so a caller's own autocast applies.
+        dtype = self.sample_dtype if dtype is None else dtype
+        if dtype is None or dtype == torch.float32:
             return contextlib.nullcontext()
-        return torch.autocast(device.type, dtype=self.sample_dtype)
+        return torch.autocast(device.type, dtype=dtype)
 
     @torch.no_grad()
     def sample(
@@ -367,6 +374,7 @@ class DynamicsModel(nn.Module):
         propagation: str = "tsinf",
         generator: torch.Generator | None = None,
         deterministic: bool = False,
+        dtype: torch.dtype | None = None,
     ) -> tuple[Tensor, Tensor | None, Tensor]:
         """Sample next observations for particles.
 
@@ -382,6 +390,9 @@ class DynamicsModel(nn.Module):
             generator (torch.Generator, optional): noise and member draws (default: the model's
                 own seeded generator, on the model's device).
             deterministic (bool): use the member mean instead of sampling aleatoric noise.
+            dtype (torch.dtype, optional): compute dtype of this call's ensemble matmuls
+                (e.g. ``torch.bfloat16``, under ``torch.autocast``); default ``sample_dtype``.
+                Outputs are float32 either way.
 
         Returns:
             ``(next_obs [..., o], reward [...] or None, member [...])``.
@@ -405,7 +416,7 @@ class DynamicsModel(nn.Module):
                 f"member must have the leading shape of obs {tuple(batch)}, got "
                 f"{tuple(member.shape)}."
             )
-        with self._precision(x.device):
+        with self._precision(x.device, dtype):
             if propagation == "expectation":
                 mean, log_var = self.ensemble(x, self.elite_indices)
             else:
@@ -422,7 +433,9 @@ class DynamicsModel(nn.Module):
         return next_obs, reward, member
 
     @torch.no_grad()
-    def elite_mean_step(self, obs: Tensor, action: Tensor) -> tuple[Tensor, Tensor | None, Tensor]:
+    def elite_mean_step(
+        self, obs: Tensor, action: Tensor, *, dtype: torch.dtype | None = None
+    ) -> tuple[Tensor, Tensor | None, Tensor]:
         """The elites' mixture-mean prediction and their disagreement, without sampling.
 
         Every elite member evaluates every row (cost ``E_elite x N`` rows), so the spread of
@@ -431,6 +444,8 @@ class DynamicsModel(nn.Module):
         Args:
             obs (Tensor): `[..., o]`.
             action (Tensor): `[..., a]`, same leading dims.
+            dtype (torch.dtype, optional): compute dtype of the ensemble call (as in
+                :meth:`sample`).
 
         Returns:
             ``(next_obs [..., o], reward [...] or None, disagreement [...])``: the mean of the
@@ -443,7 +458,7 @@ class DynamicsModel(nn.Module):
         batch = obs.shape[:-1]
         flat_obs = obs.reshape(-1, self.obs_dim)
         x = self._norm_inputs(flat_obs, action.reshape(-1, self.action_dim))
-        with self._precision(x.device):
+        with self._precision(x.device, dtype):
             member_mean, _ = self.ensemble(x, self.elite_indices)  # [E_el, N, out]
         member_mean = member_mean.float()
         spread = member_mean[..., : self.obs_dim].var(dim=0, correction=0).mean(dim=-1)

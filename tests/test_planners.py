@@ -12,6 +12,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 
+from torchrl_mbrl.checks import NonFiniteError
 from torchrl_mbrl.envs import get_task
 from torchrl_mbrl.envs.model_env import ModelEnv
 from torchrl_mbrl.models import DynamicsModel
@@ -46,7 +47,11 @@ class LinearModelEnv(ModelBasedEnvBase):
         self.calls: list[dict] = []
         self.t = 0
 
-    def step_tensors(self, obs, action, member, done=None):
+    @property
+    def elite_ids(self):
+        return torch.zeros(1, dtype=torch.long)
+
+    def step_tensors(self, obs, action, member, done=None, *, propagation=None, dtype=None):
         self.calls.append({"member": member.clone(), "action": action.clone()})
         nxt = obs @ self.A.T + action @ self.B.T
         reward = -((nxt @ self.Q) * nxt).sum(-1) - ((action @ self.R) * action).sum(-1)
@@ -222,7 +227,7 @@ class TestOptimizers:
 
     def test_icem_population_decay_and_carry_over(self):
         opt = ICEMOptimizer(1, 5, num_candidates=100, top_k=10, optim_steps=4,
-                            keep_elites_fraction=0.3, generator=torch.Generator().manual_seed(0))
+                            keep_top_fraction=0.3, generator=torch.Generator().manual_seed(0))
         assert [opt.population(i) for i in range(4)] == [100, 80, 64, 51]
         sizes = []
 
@@ -231,11 +236,11 @@ class TestOptimizers:
             return -(u**2).sum(dim=(-1, -2))
 
         prev = torch.full((1, 10, 5, 1), 0.25)
-        res = opt.optimize(score, torch.zeros(1, 5, 1), prev_elites=prev)
+        res = opt.optimize(score, torch.zeros(1, 5, 1), prev_top=prev)
         # carried elites (3) join every iteration; the mean joins the last one
         assert sizes == [103, 83, 67, 55] and res.num_evaluated == sum(sizes)
-        shifted = opt.shift_elites(res.elites)
-        torch.testing.assert_close(shifted[:, :, :-1], res.elites[:, :, 1:])
+        shifted = opt.shift_top_candidates(res.top_candidates)
+        torch.testing.assert_close(shifted[:, :, :-1], res.top_candidates[:, :, 1:])
         assert (shifted.abs() <= 1).all()
 
     def test_bad_arguments(self):
@@ -281,17 +286,22 @@ class TestPETSPlanner:
         assert torch.isfinite(action).all() and -2.0 <= float(action) <= 0.5 + 1e-5
         if optimizer == "cem":  # the smoothed mean still moves towards the better actions
             assert float(action) > 0.0
+        # every candidate NaN: refused loudly (issue 16 item 4), or the previous plan by option
         env_all_nan = double_integrator(low=-2.0, high=2.0, nan_above=-3.0)
         planner = small_planner(env_all_nan, optimizer=optimizer)
-        action = planner(TensorDict({"observation": torch.tensor([1.0, 0.0])}, []))["action"]
-        assert torch.isfinite(action).all() and -2.0 <= float(action) <= 2.0
+        with pytest.raises(NonFiniteError, match="every candidate"):
+            planner(TensorDict({"observation": torch.tensor([1.0, 0.0])}, []))
+        planner = small_planner(env_all_nan, optimizer=optimizer, on_nonfinite="previous_plan")
+        with pytest.warns(RuntimeWarning, match="previous plan"):
+            action = planner(TensorDict({"observation": torch.tensor([1.0, 0.0])}, []))["action"]
+        assert torch.isfinite(action).all() and float(action) == 0.0  # no plan yet: the centre
 
     def test_done_particles_stop_accruing_reward(self):
         env = LinearModelEnv(np.eye(1), np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)),
                              -1.0, 1.0, terminate_after=3)
         env.step_tensors_orig = env.step_tensors
 
-        def constant_reward(obs, action, member, done=None):
+        def constant_reward(obs, action, member, done=None, **kwargs):
             nxt, _, term, member = env.step_tensors_orig(obs, action, member, done)
             return nxt, torch.ones(obs.shape[0]), term, member  # ignores done on purpose
 
@@ -348,9 +358,9 @@ class TestPETSPlanner:
             calls = []
             orig = env.step_tensors
 
-            def recording(obs, action, member, done=None, *, propagation=None, _orig=orig,
-                          _calls=calls):
-                out = _orig(obs, action, member, done, propagation=propagation)
+            def recording(obs, action, member, done=None, *, propagation=None, dtype=None,
+                          _orig=orig, _calls=calls):
+                out = _orig(obs, action, member, done, propagation=propagation, dtype=dtype)
                 _calls.append((member.clone(), out[3].clone()))
                 return out
 
@@ -381,21 +391,21 @@ class TestPETSPlanner:
         orig = env.dynamics_model.sample
 
         def spy(*args, **kwargs):
-            seen.append(env.dynamics_model.sample_dtype)
+            seen.append((kwargs.get("dtype"), env.dynamics_model.sample_dtype))
             return orig(*args, **kwargs)
 
         env.dynamics_model.sample = spy
         action = planner(TensorDict({"observation": torch.zeros(4)}, []))["action"]
         assert torch.isfinite(action).all() and action.dtype == torch.float32
-        assert seen and all(d == torch.bfloat16 for d in seen)
-        assert env.dynamics_model.sample_dtype is None  # restored after the call
+        # the compute dtype is an argument of the step, the model's attribute is never patched
+        assert seen and all(d == (torch.bfloat16, None) for d in seen)
 
     def test_disagreement_penalty_steers_back_to_the_data(self):
         # Zero reward everywhere: only the penalty can tell candidates apart. The nominal
         # step's "disagreement" is the distance of the position from 0 (where the data would
         # be), so from x = 1 the plan must push the cart back, hard.
         class PenalisedEnv(LinearModelEnv):
-            def nominal_step(self, obs, action, done=None):
+            def nominal_step(self, obs, action, done=None, *, dtype=None):
                 nxt = obs @ self.A.T + action @ self.B.T
                 zero = torch.zeros(obs.shape[:-1], device=obs.device)
                 return nxt, zero, zero.bool(), nxt[..., 0].abs()

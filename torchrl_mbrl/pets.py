@@ -14,6 +14,7 @@ import json
 import math
 import os
 import time
+import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -567,7 +568,11 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--horizon", type=int, default=None)
     g.add_argument("--iters", type=int, default=None, help="CEM iterations per action")
     g.add_argument("--candidates", type=int, default=None)
-    g.add_argument("--elites", type=int, default=None, help="CEM top-k")
+    g.add_argument("--top-candidates", dest="top_k", type=int, default=None,
+                   help="CEM top-k: candidates the proposal is refitted to (not the "
+                        "ensemble's --elite-members)")
+    g.add_argument("--elites", dest="elites_deprecated", type=int, default=None,
+                   help="deprecated alias of --top-candidates")
     g.add_argument("--particles", type=int, default=None)
     g.add_argument("--optimizer", choices=("cem", "icem"), default="cem")
     g.add_argument("--propagation", choices=("tsinf", "ts1", "expectation"), default="tsinf")
@@ -603,6 +608,11 @@ def _parser() -> argparse.ArgumentParser:
 def cli_main(argv: Sequence[str] | None = None) -> int:
     """``mbrl train pets [options]``: run PETS and write a run directory. Returns 0."""
     args = _parser().parse_args(list(argv or []))
+    if args.elites_deprecated is not None:
+        warnings.warn("--elites is deprecated; use --top-candidates (CEM's top-k, not the "
+                      "ensemble's --elite-members).", DeprecationWarning, stacklevel=2)
+        if args.top_k is None:
+            args.top_k = args.elites_deprecated
     if args.threads:
         torch.set_num_threads(args.threads)
     preset = dict(PRESETS.get(args.env, {}))
@@ -610,7 +620,7 @@ def cli_main(argv: Sequence[str] | None = None) -> int:
     preset.pop("episodes", None)
     overrides = dict(
         planning_horizon=args.horizon, optim_steps=args.iters, num_candidates=args.candidates,
-        top_k=args.elites, num_particles=args.particles, num_members=args.ensemble_size,
+        top_k=args.top_k, num_particles=args.particles, num_members=args.ensemble_size,
         num_elites=args.elite_members,
         hidden_sizes=tuple(args.hidden) if args.hidden else None,
         initial_steps=args.initial_steps,

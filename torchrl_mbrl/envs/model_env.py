@@ -136,7 +136,13 @@ class ModelEnv(ModelBasedEnvBase):
         self._gen.manual_seed(
             int(seed) if seed is not None else int(torch.randint(2**62, ()).item())
         )
-        super().__init__(dynamics_model, device=device, batch_size=torch.Size(batch_size))
+        # allow_done_after_reset: a terminated particle stays done through a partial reset.
+        super().__init__(
+            dynamics_model,
+            device=device,
+            batch_size=torch.Size(batch_size),
+            allow_done_after_reset=True,
+        )
         self.dynamics_model = dynamics_model
         self.task = task
         self.propagation = propagation
@@ -356,13 +362,17 @@ class ModelEnv(ModelBasedEnvBase):
         member = tensordict.get("member", None) if tensordict is not None else None
         if member is None or member.shape != batch:
             member = self.dynamics_model.sample_members(batch, self._gen)
-        false = torch.zeros(*batch, 1, dtype=torch.bool, device=self.device)
+        terminated = torch.zeros(*batch, 1, dtype=torch.bool, device=self.device)
+        if tensordict is not None and "_reset" in tensordict.keys():
+            # A partial reset from rollout's maybe_reset (e.g. under a TransformedEnv, whose
+            # maybe_reset is EnvBase's): terminated particles stay absorbing.
+            terminated = tensordict.get("terminated", terminated).to(torch.bool)
         return TensorDict(
             {
                 "observation": obs,
                 "member": member.to(self.device, torch.long),
-                "terminated": false,
-                "done": false.clone(),
+                "terminated": terminated,
+                "done": terminated.clone(),
             },
             batch_size=batch,
             device=self.device,

@@ -8,10 +8,11 @@ from torchrl_mbrl.planners.optimizers import (
     colored_noise,
     truncated_normal,
 )
-from torchrl_mbrl.planners.pets_planner import PROPAGATIONS, PETSPlanner
+from torchrl_mbrl.planners.pets_planner import ON_NONFINITE, PROPAGATIONS, PETSPlanner
 
 __all__ = [
     "OBJECTIVES",
+    "ON_NONFINITE",
     "PROPAGATIONS",
     "CEMOptimizer",
     "ICEMOptimizer",

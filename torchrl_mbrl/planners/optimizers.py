@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from collections.abc import Callable
 
 import torch
@@ -126,29 +127,47 @@ class OptimResult:
         std (Tensor): ``[B, H, A]`` the final proposal std.
         best (Tensor): ``[B, H, A]`` the best sequence scored during the call.
         best_score (Tensor): ``[B]`` its score (``-inf`` if every candidate was non-finite).
-        elites (Tensor): ``[B, K, H, A]`` the last iteration's elites (for iCEM's carry-over).
+        top_candidates (Tensor): ``[B, K, H, A]`` the last iteration's ``top_k`` candidates
+            (for iCEM's carry-over). CEM's "elites"; renamed so they are not confused with
+            the ensemble's elite members.
         solution (Tensor): ``[B, H, A]`` what the optimiser returns (``mean`` or ``best``).
         num_evaluated (int): candidate sequences scored per batch row.
-        elite_score_mean (Tensor): ``[B]`` mean score of the final elites (a diagnostic).
+        top_score_mean (Tensor): ``[B]`` mean finite score of the final top candidates (a
+            diagnostic; NaN where none was finite).
     """
 
     mean: torch.Tensor
     std: torch.Tensor
     best: torch.Tensor
     best_score: torch.Tensor
-    elites: torch.Tensor
+    top_candidates: torch.Tensor
     solution: torch.Tensor
     num_evaluated: int
-    elite_score_mean: torch.Tensor
+    top_score_mean: torch.Tensor
+
+    @property
+    def elites(self) -> torch.Tensor:
+        """Deprecated alias of :attr:`top_candidates`."""
+        warnings.warn("OptimResult.elites is deprecated; use top_candidates.", DeprecationWarning,
+                      stacklevel=2)
+        return self.top_candidates
+
+    @property
+    def elite_score_mean(self) -> torch.Tensor:
+        """Deprecated alias of :attr:`top_score_mean`."""
+        warnings.warn("OptimResult.elite_score_mean is deprecated; use top_score_mean.",
+                      DeprecationWarning, stacklevel=2)
+        return self.top_score_mean
 
 
 class CEMOptimizer:
     """The cross-entropy method as used by PETS, over ``[B]`` independent problems at once.
 
     Each iteration draws ``num_candidates`` sequences from a diagonal Gaussian truncated to
-    ``[-1, 1]``, scores them, takes the ``top_k`` as elites and moves the proposal towards
-    the elite mean and std with momentum: ``mean <- alpha * mean + (1 - alpha) * elite_mean``
-    (likewise for the std, floored at ``min_std``). Non-finite scores rank last.
+    ``[-1, 1]``, scores them, keeps the ``top_k`` best ("top candidates"; CEM's elites, not
+    the ensemble's elite members) and moves the proposal towards their mean and std with
+    momentum: ``mean <- alpha * mean + (1 - alpha) * top_mean`` (likewise for the std,
+    floored at ``min_std``). Non-finite scores rank last.
 
     Args:
         action_dim (int): ``A``.
@@ -156,7 +175,7 @@ class CEMOptimizer:
 
     Keyword Args:
         num_candidates (int): population per iteration.
-        top_k (int): number of elites, ``1 <= top_k <= num_candidates``.
+        top_k (int): number of top candidates refitted to, ``1 <= top_k <= num_candidates``.
         optim_steps (int): iterations per call.
         alpha (float): momentum in ``[0, 1)``: weight of the previous proposal.
         init_std (float): proposal std at the start of each call (normalised units; ``0.5``
@@ -218,7 +237,17 @@ class CEMOptimizer:
     def _noise(self, shape: tuple[int, ...], dtype: torch.dtype, device: torch.device):
         return torch.randn(shape, generator=self.generator, device=device, dtype=dtype)
 
-    def _sample(self, mean: torch.Tensor, std: torch.Tensor, n: int) -> torch.Tensor:
+    def sample(self, mean: torch.Tensor, std: torch.Tensor, n: int) -> torch.Tensor:
+        """``n`` sequences per batch row from the proposal, inside ``[-1, 1]``.
+
+        Args:
+            mean (Tensor): ``[B, H, A]``.
+            std (Tensor): ``[B, H, A]``.
+            n (int): sequences per row.
+
+        Returns:
+            Tensor ``[B, n, H, A]`` (the optimiser's noise: white for CEM, colored for iCEM).
+        """
         b = mean.shape[0]
         z = self._noise((b, n, self.horizon, self.action_dim), mean.dtype, mean.device)
         return truncated_normal(mean.unsqueeze(1), std.unsqueeze(1), z)
@@ -227,13 +256,13 @@ class CEMOptimizer:
         self,
         mean: torch.Tensor,
         std: torch.Tensor,
-        elites: torch.Tensor,
+        top: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        elite_mean = elites.mean(dim=1)
+        top_mean = top.mean(dim=1)
         # correction=0: well defined for top_k = 1 (torchrl's CEMPlanner yields NaN there).
-        elite_std = elites.std(dim=1, correction=0)
-        mean = self.alpha * mean + (1.0 - self.alpha) * elite_mean
-        std = (self.alpha * std + (1.0 - self.alpha) * elite_std).clamp_min(self.min_std)
+        top_std = top.std(dim=1, correction=0)
+        mean = self.alpha * mean + (1.0 - self.alpha) * top_mean
+        std = (self.alpha * std + (1.0 - self.alpha) * top_std).clamp_min(self.min_std)
         return mean.clamp(-1.0, 1.0), std
 
     @staticmethod
@@ -265,12 +294,12 @@ class CEMOptimizer:
     def _track_best(
         best: torch.Tensor,
         best_score: torch.Tensor,
-        elites: torch.Tensor,
-        elite_scores: torch.Tensor,
+        top: torch.Tensor,
+        top_scores: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        better = elite_scores[:, 0] > best_score
-        best = torch.where(better[:, None, None], elites[:, 0], best)
-        return best, torch.where(better, elite_scores[:, 0], best_score)
+        better = top_scores[:, 0] > best_score
+        best = torch.where(better[:, None, None], top[:, 0], best)
+        return best, torch.where(better, top_scores[:, 0], best_score)
 
     # -- the loop ---------------------------------------------------------------------------
     def optimize(
@@ -278,7 +307,8 @@ class CEMOptimizer:
         score_fn: ScoreFn,
         init_mean: torch.Tensor,
         init_std: torch.Tensor | None = None,
-        prev_elites: torch.Tensor | None = None,
+        prev_top: torch.Tensor | None = None,
+        **deprecated: torch.Tensor | None,
     ) -> OptimResult:
         """Maximise ``score_fn`` starting from ``init_mean``.
 
@@ -286,35 +316,37 @@ class CEMOptimizer:
             score_fn (Callable): ``u [B, N, H, A] -> scores [B, N]`` (higher is better).
             init_mean (Tensor): ``[B, H, A]`` in ``[-1, 1]`` (e.g. the shifted last plan).
             init_std (Tensor, optional): ``[B, H, A]``; defaults to ``init_std`` everywhere.
-            prev_elites (Tensor, optional): ignored by CEM (used by iCEM).
+            prev_top (Tensor, optional): ignored by CEM (iCEM's carried-over top candidates;
+                ``prev_elites`` is its deprecated name).
 
         Returns:
             :class:`OptimResult`.
         """
-        del prev_elites
+        del prev_top
+        _renamed(deprecated, "prev_elites", "prev_top")
         self._check_init(init_mean)
         mean = init_mean.clamp(-1.0, 1.0)
         std = torch.full_like(mean, self.init_std) if init_std is None else init_std
         best = mean.clone()
         best_score = torch.full(mean.shape[:1], -math.inf, dtype=mean.dtype, device=mean.device)
-        elites = elite_scores = None
+        top = top_scores = None
         for _ in range(self.optim_steps):
-            candidates = self._sample(mean, std, self.num_candidates)
-            elites, elite_scores = self._select(
+            candidates = self.sample(mean, std, self.num_candidates)
+            top, top_scores = self._select(
                 candidates, self._score(score_fn, candidates), self.top_k
             )
-            best, best_score = self._track_best(best, best_score, elites, elite_scores)
-            mean, std = self._refit(mean, std, elites)
-        assert elites is not None and elite_scores is not None
+            best, best_score = self._track_best(best, best_score, top, top_scores)
+            mean, std = self._refit(mean, std, top)
+        assert top is not None and top_scores is not None
         return OptimResult(
             mean=mean,
             std=std,
             best=best,
             best_score=best_score,
-            elites=elites,
+            top_candidates=top,
             solution=mean if self.return_mode == "mean" else best,
             num_evaluated=self.num_candidates * self.optim_steps,
-            elite_score_mean=_finite_mean(elite_scores),
+            top_score_mean=_finite_mean(top_scores),
         )
 
     def evaluations_per_call(self) -> int:
@@ -329,16 +361,18 @@ class ICEMOptimizer(CEMOptimizer):
       action sequences);
     - population decay: iteration ``i`` draws ``max(num_candidates * decay**-i, 2 * top_k)``
       new candidates;
-    - elite carry-over: a ``keep_elites_fraction`` of the previous iteration's elites joins
-      the next population, and the same fraction of the previous *time step's* final elites
-      (shifted one step, see :meth:`shift_elites`) joins the first one;
+    - carry-over of top candidates (the paper's "elites"): a ``keep_top_fraction`` of the
+      previous iteration's top candidates joins the next population, and the same fraction
+      of the previous *time step's* final ones (shifted one step, see
+      :meth:`shift_top_candidates`) joins the first one;
     - the proposal mean joins the last iteration's population;
     - ``return_mode="best"`` (default): the best sequence found is executed.
 
     Keyword Args:
         beta (float): colored-noise exponent (``0`` = white noise).
         population_decay (float): ``>= 1``.
-        keep_elites_fraction (float): in ``[0, 1]``.
+        keep_top_fraction (float): in ``[0, 1]`` (``keep_elites_fraction`` is its deprecated
+            name).
         **kwargs: as for :class:`CEMOptimizer`.
 
     Examples:
@@ -357,24 +391,29 @@ class ICEMOptimizer(CEMOptimizer):
         *,
         beta: float = 2.0,
         population_decay: float = 1.25,
-        keep_elites_fraction: float = 0.3,
+        keep_top_fraction: float = 0.3,
         return_mode: str = "best",
         **kwargs,
     ) -> None:
+        old = kwargs.pop("keep_elites_fraction", None)
+        if old is not None:
+            _renamed({"keep_elites_fraction": old}, "keep_elites_fraction", "keep_top_fraction")
+            keep_top_fraction = old
         super().__init__(action_dim, horizon, return_mode=return_mode, **kwargs)
         if beta < 0:
             raise ValueError(f"beta (colored-noise exponent) must be >= 0, got {beta}.")
         if population_decay < 1.0:
             raise ValueError(f"population_decay must be >= 1, got {population_decay}.")
-        if not 0.0 <= keep_elites_fraction <= 1.0:
-            raise ValueError(f"keep_elites_fraction must be in [0, 1], got {keep_elites_fraction}.")
+        if not 0.0 <= keep_top_fraction <= 1.0:
+            raise ValueError(f"keep_top_fraction must be in [0, 1], got {keep_top_fraction}.")
         self.beta = float(beta)
         self.population_decay = float(population_decay)
-        self.keep_elites_fraction = float(keep_elites_fraction)
+        self.keep_top_fraction = float(keep_top_fraction)
 
     @property
-    def num_kept_elites(self) -> int:
-        return round(self.keep_elites_fraction * self.top_k)
+    def num_kept(self) -> int:
+        """Top candidates carried over into the next population."""
+        return round(self.keep_top_fraction * self.top_k)
 
     def population(self, iteration: int) -> int:
         """New samples drawn at ``iteration`` (0-based)."""
@@ -384,34 +423,43 @@ class ICEMOptimizer(CEMOptimizer):
     def _noise(self, shape: tuple[int, ...], dtype: torch.dtype, device: torch.device):
         return colored_noise(self.beta, shape, generator=self.generator, device=device, dtype=dtype)
 
+    def shift_top_candidates(self, top: torch.Tensor) -> torch.Tensor:
+        """Top candidates ``[B, K, H, A]`` of the previous time step, shifted one step forward;
+        the new last step is drawn from the initial proposal (centre of the bounds)."""
+        centre = torch.zeros_like(top[:, 0])
+        tail = self.sample(centre, torch.full_like(centre, self.init_std), top.shape[1])
+        return torch.cat([top[:, :, 1:], tail[:, :, -1:]], dim=2)
+
     def shift_elites(self, elites: torch.Tensor) -> torch.Tensor:
-        """Elites ``[B, K, H, A]`` of the previous time step, shifted one step forward; the
-        new last step is drawn from the initial proposal (centre of the bounds)."""
-        centre = torch.zeros_like(elites[:, 0])
-        tail = self._sample(centre, torch.full_like(centre, self.init_std), elites.shape[1])
-        return torch.cat([elites[:, :, 1:], tail[:, :, -1:]], dim=2)
+        """Deprecated alias of :meth:`shift_top_candidates`."""
+        _renamed({"shift_elites": elites}, "shift_elites", "shift_top_candidates")
+        return self.shift_top_candidates(elites)
 
     def optimize(
         self,
         score_fn: ScoreFn,
         init_mean: torch.Tensor,
         init_std: torch.Tensor | None = None,
-        prev_elites: torch.Tensor | None = None,
+        prev_top: torch.Tensor | None = None,
+        **deprecated: torch.Tensor | None,
     ) -> OptimResult:
-        """Maximise ``score_fn``; ``prev_elites`` ``[B, K', H, A]`` are the previous time step's
-        elites, already shifted (:meth:`shift_elites`)."""
+        """Maximise ``score_fn``; ``prev_top`` ``[B, K', H, A]`` are the previous time step's
+        top candidates, already shifted (:meth:`shift_top_candidates`; ``prev_elites`` is the
+        deprecated name)."""
+        old = _renamed(deprecated, "prev_elites", "prev_top")
+        prev_top = old if prev_top is None else prev_top
         self._check_init(init_mean)
         mean = init_mean.clamp(-1.0, 1.0)
         std = torch.full_like(mean, self.init_std) if init_std is None else init_std
         best = mean.clone()
         best_score = torch.full(mean.shape[:1], -math.inf, dtype=mean.dtype, device=mean.device)
         kept = None
-        if prev_elites is not None and self.num_kept_elites > 0:
-            kept = prev_elites[:, : self.num_kept_elites].to(mean.dtype)
+        if prev_top is not None and self.num_kept > 0:
+            kept = prev_top[:, : self.num_kept].to(mean.dtype)
         evaluated = 0
-        elites = elite_scores = None
+        top = top_scores = None
         for i in range(self.optim_steps):
-            parts = [self._sample(mean, std, self.population(i))]
+            parts = [self.sample(mean, std, self.population(i))]
             if kept is not None:
                 parts.append(kept)
             if i == self.optim_steps - 1:
@@ -419,26 +467,38 @@ class ICEMOptimizer(CEMOptimizer):
             candidates = torch.cat(parts, dim=1)
             evaluated += candidates.shape[1]
             k = min(self.top_k, candidates.shape[1])
-            elites, elite_scores = self._select(candidates, self._score(score_fn, candidates), k)
-            best, best_score = self._track_best(best, best_score, elites, elite_scores)
-            mean, std = self._refit(mean, std, elites)
-            kept = elites[:, : self.num_kept_elites] if self.num_kept_elites > 0 else None
-        assert elites is not None and elite_scores is not None
+            top, top_scores = self._select(candidates, self._score(score_fn, candidates), k)
+            best, best_score = self._track_best(best, best_score, top, top_scores)
+            mean, std = self._refit(mean, std, top)
+            kept = top[:, : self.num_kept] if self.num_kept > 0 else None
+        assert top is not None and top_scores is not None
         return OptimResult(
             mean=mean,
             std=std,
             best=best,
             best_score=best_score,
-            elites=elites,
+            top_candidates=top,
             solution=mean if self.return_mode == "mean" else best,
             num_evaluated=evaluated,
-            elite_score_mean=_finite_mean(elite_scores),
+            top_score_mean=_finite_mean(top_scores),
         )
 
     def evaluations_per_call(self) -> int:
-        """Candidate sequences scored per call and batch row (with carried-over elites)."""
-        kept = self.num_kept_elites
+        """Candidate sequences scored per call and batch row (with carried-over ones)."""
+        kept = self.num_kept
         return sum(self.population(i) + kept for i in range(self.optim_steps)) + 1
+
+
+def _renamed(given: dict, old: str, new: str) -> object:
+    # The value passed under a deprecated name (with a DeprecationWarning), else None.
+    unknown = set(given) - {old}
+    if unknown:
+        raise TypeError(f"unexpected keyword argument(s) {sorted(unknown)}")
+    if old not in given:
+        return None
+    warnings.warn(f"{old!r} is deprecated; use {new!r} (CEM's top candidates, not the "
+                  "ensemble's elite members).", DeprecationWarning, stacklevel=3)
+    return given[old]
 
 
 def _finite_mean(scores: torch.Tensor) -> torch.Tensor:

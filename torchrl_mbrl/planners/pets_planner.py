@@ -3,26 +3,29 @@
 from __future__ import annotations
 
 import contextlib
-import inspect
 import math
 import time
-from collections.abc import Iterator
+import warnings
 from typing import TYPE_CHECKING, Any
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded
+from torchrl.envs import TransformedEnv
 from torchrl.modules.planners import MPCPlannerBase
 
+from torchrl_mbrl.checks import NonFiniteError
+from torchrl_mbrl.models.dynamics import PROPAGATIONS
 from torchrl_mbrl.planners.objectives import ParticleObjective, sanitize_scores
 from torchrl_mbrl.planners.optimizers import CEMOptimizer, ICEMOptimizer, OptimResult
 
 if TYPE_CHECKING:
     from torchrl.envs import EnvBase
 
-__all__ = ["PROPAGATIONS", "PETSPlanner"]
+__all__ = ["ON_NONFINITE", "PROPAGATIONS", "PETSPlanner"]
 
-PROPAGATIONS = ("tsinf", "ts1", "expectation")
+#: What :class:`PETSPlanner` does when every candidate's score is non-finite.
+ON_NONFINITE = ("raise", "previous_plan")
 
 
 class PETSPlanner(MPCPlannerBase):
@@ -37,8 +40,19 @@ class PETSPlanner(MPCPlannerBase):
     the same split for every candidate); with ``"ts1"`` the model draws a fresh member for
     every particle at every step; ``"expectation"`` propagates the ensemble's mean (no
     sampling). All ``num_candidates x num_particles`` particles advance in one batched model
-    call per time step (:meth:`ModelEnv.step_tensors`). A particle stops accruing reward
-    after its first ``terminated`` step (that step's reward still counts).
+    call per time step. A particle stops accruing reward after its first ``done`` step (that
+    step's reward still counts).
+
+    Two paths, one result: over a bare :class:`~torchrl_mbrl.envs.ModelEnv` (or an env with
+    the same ``step_tensors``/``elite_ids`` interface) the rollouts call
+    :meth:`ModelEnv.step_tensors` directly, without tensordicts (the fast path). Over a
+    ``TransformedEnv`` with any transform stacked on the model env (a reward transform,
+    ``StepCounter``, ...), or over any other TorchRL env, they go through ``env.reset`` and
+    ``env.rollout`` as TorchRL's ``CEMPlanner`` does, so every transform is honoured; the
+    particles are then rows of a ``[*batch, candidates * particles]`` tensordict and, for a
+    ``ModelEnv`` underneath, their members are set through its ``"member"`` state. A model
+    env with a ``batch_size`` works on both paths (the observation batch must start with it
+    on the tensordict path).
 
     The candidate score is the ``objective`` over particle returns; ``"mean"`` is PETS
     (risk-neutral). ``"mean_std"``, ``"cvar"``, ``"worst"`` and ``epistemic_coef`` are
@@ -52,6 +66,10 @@ class PETSPlanner(MPCPlannerBase):
     stay where the model has data. (Measured on InvertedPendulum-v5, whose rail failures are
     a planning problem, it did not help: ``examples/benchmarks/results/pets_returns.md``.)
     Non-finite returns rank last; the emitted action is always finite and inside the bounds.
+    When *every* candidate of a batch row scores non-finite (e.g. a model with NaN weights),
+    the planner raises :class:`~torchrl_mbrl.checks.NonFiniteError`, or, with
+    ``on_nonfinite="previous_plan"``, warns and executes the previous plan shifted one step
+    (the centre of the bounds if there is none).
 
     Warm start: the solution of the previous call, shifted one step (last step reset to the
     centre of the bounds), is the next call's initial mean; the std restarts at
@@ -68,12 +86,14 @@ class PETSPlanner(MPCPlannerBase):
     costs little, but add ``InitTracker()`` to be exact.
 
     Args:
-        model_env (ModelEnv): a :class:`~torchrl_mbrl.envs.ModelEnv` (or any env exposing a
-            bounded ``action_spec``, an ``"observation"`` spec and ``step_tensors``).
+        model_env (EnvBase): a :class:`~torchrl_mbrl.envs.ModelEnv`, a ``TransformedEnv``
+            over one, or any TorchRL env with a bounded ``action_spec`` whose ``reset(td)``
+            takes the start state under ``model_observation_key``.
         planning_horizon (int): ``H``.
         optim_steps (int): CEM iterations per action.
         num_candidates (int): action sequences per iteration (iCEM: of the first iteration).
-        top_k (int): elites per iteration.
+        top_k (int): top candidates per iteration (CEM's "elites": the candidates the
+            proposal is refitted to; not the ensemble's elite members).
         num_particles (int): particles per candidate.
         propagation (str): ``"tsinf"`` (TS∞), ``"ts1"`` or ``"expectation"``.
         objective (str): ``"mean"`` (PETS), ``"mean_std"``, ``"cvar"`` or ``"worst"``.
@@ -95,20 +115,27 @@ class PETSPlanner(MPCPlannerBase):
             (the smoothed mean, as in PETS) and ``"best"`` for iCEM.
         beta (float): iCEM colored-noise exponent.
         population_decay (float): iCEM population decay factor.
-        keep_elites_fraction (float): iCEM elite carry-over fraction.
+        keep_top_fraction (float): iCEM's carry-over fraction of top candidates
+            (``keep_elites_fraction`` is its deprecated name).
         warm_start (bool): shift the previous solution into the next call.
-        autocast_dtype (torch.dtype, optional): run the model rollouts under
-            ``torch.autocast`` with this dtype (e.g. ``torch.bfloat16`` on CPUs with bf16
-            matmul units). Returns are accumulated in float32.
+        autocast_dtype (torch.dtype, optional): compute dtype of the ensemble matmuls (e.g.
+            ``torch.bfloat16`` on CPUs with bf16 matmul units), passed to
+            ``step_tensors(..., dtype=)`` on the fast path (the task's reward stays float32);
+            on the tensordict path the rollout runs under ``torch.autocast``. Returns are
+            accumulated in float32.
+        on_nonfinite (str): ``"raise"`` (default) or ``"previous_plan"``, see above.
         seed (int, optional): seed of the planner's sampling generator.
-        observation_key (NestedKey): where the real observation is read.
+        observation_key (NestedKey): where the real env's observation is read.
+        model_observation_key (NestedKey): the model env's observation/state key (default
+            ``"observation"``); its spec gives the observation size and dtype.
         action_key (NestedKey): where the action is written.
 
     Attributes:
         last_info (dict): about the last call: ``plan_time_s``, ``num_evaluated``
             (candidates scored per batch row), ``model_rows`` (rows pushed through the
             model: particle-steps, plus ``E_elite`` per nominal step), ``best_score``,
-            ``elite_score_mean``, ``proposal_std``.
+            ``top_score_mean``, ``proposal_std``, ``path`` (``"step_tensors"`` or
+            ``"rollout"``) and ``fallback_rows`` (rows that fell back to the previous plan).
         total_model_rows (int): model rows (as in ``model_rows``) since construction (a
             model-call budget).
 
@@ -130,7 +157,15 @@ class PETSPlanner(MPCPlannerBase):
 
         As the policy of a real env (``GymWrapper(make_env("Pendulum-v1")).rollout(200,
         planner)``) or of a torchrl ``Collector``, the planner reads ``"observation"`` and
-        writes ``"action"``.
+        writes ``"action"``. A transform on the model env is planned through:
+
+        >>> from torchrl.envs import RewardScaling, TransformedEnv
+        >>> negated = TransformedEnv(model_env, RewardScaling(loc=0.0, scale=-1.0))
+        >>> planner = PETSPlanner(negated, planning_horizon=5, optim_steps=2,
+        ...                       num_candidates=20, top_k=4, num_particles=4, seed=0)
+        >>> _ = planner(TensorDict({"observation": torch.zeros(3)}, []))
+        >>> planner.last_info["path"]
+        'rollout'
     """
 
     def __init__(
@@ -155,17 +190,29 @@ class PETSPlanner(MPCPlannerBase):
         return_mode: str | None = None,
         beta: float = 2.0,
         population_decay: float = 1.25,
-        keep_elites_fraction: float = 0.3,
+        keep_top_fraction: float = 0.3,
         warm_start: bool = True,
         autocast_dtype: torch.dtype | None = None,
+        on_nonfinite: str = "raise",
         seed: int | None = None,
         observation_key: Any = "observation",
+        model_observation_key: Any = "observation",
         action_key: Any = "action",
+        keep_elites_fraction: float | None = None,
     ) -> None:
         super().__init__(env=model_env, action_key=action_key)
         # The planner reads only the real observation (ModelEnv's "member" is model state).
         self.in_keys = [observation_key]
         self.observation_key = observation_key
+        self.model_observation_key = model_observation_key
+        if keep_elites_fraction is not None:
+            warnings.warn(
+                "keep_elites_fraction is deprecated; use keep_top_fraction (CEM's top "
+                "candidates, not the ensemble's elite members).",
+                DeprecationWarning,
+                stacklevel=2,
+            )
+            keep_top_fraction = keep_elites_fraction
         spec = model_env.action_spec
         if not isinstance(spec, Bounded):
             raise ValueError(
@@ -178,11 +225,11 @@ class PETSPlanner(MPCPlannerBase):
             raise ValueError(f"num_particles must be >= 1, got {num_particles}.")
         if optimizer not in ("cem", "icem"):
             raise ValueError(f"optimizer must be 'cem' or 'icem', got {optimizer!r}.")
-        if not hasattr(model_env, "step_tensors"):
-            raise ValueError(
-                "model_env must provide step_tensors(obs, action, member, done) (use "
-                "torchrl_mbrl.envs.ModelEnv)."
-            )
+        if on_nonfinite not in ON_NONFINITE:
+            raise ValueError(f"on_nonfinite must be one of {ON_NONFINITE}, got {on_nonfinite!r}.")
+        # The fast path calls step_tensors of the env itself, never of an env under transforms.
+        self._base_env, stacked = _unwrap(model_env)
+        self._fast = not stacked and hasattr(self._base_env, "step_tensors")
         self.objective = ParticleObjective(
             objective, risk_coef=risk_coef, cvar_level=cvar_level, epistemic_coef=epistemic_coef
         )
@@ -193,10 +240,30 @@ class PETSPlanner(MPCPlannerBase):
             )
         if not (math.isfinite(disagreement_coef) and disagreement_coef >= 0.0):
             raise ValueError(f"disagreement_coef must be finite and >= 0, got {disagreement_coef}.")
-        if disagreement_coef > 0.0 and not hasattr(model_env, "nominal_step"):
+        if disagreement_coef > 0.0 and not (self._fast and hasattr(model_env, "nominal_step")):
             raise ValueError(
-                "disagreement_coef > 0 needs model_env.nominal_step(obs, action, done) "
-                "(torchrl_mbrl.envs.ModelEnv provides it)."
+                "disagreement_coef > 0 needs model_env.nominal_step(obs, action, done) on a "
+                "bare torchrl_mbrl.envs.ModelEnv (no transforms stacked on it)."
+            )
+        self._has_members = hasattr(self._base_env, "elite_ids") and (
+            self._fast or "member" in self._base_env.state_spec.keys()
+        )
+        if self._fast and not hasattr(self._base_env, "elite_ids"):
+            raise ValueError(
+                "model_env.step_tensors needs an elite_ids attribute (the ensemble members that "
+                "propagate particles); torchrl_mbrl.envs.ModelEnv provides it."
+            )
+        if self.objective.needs_members and not self._has_members:
+            raise ValueError(
+                "epistemic_coef != 0 needs particles with ensemble members (a ModelEnv)."
+            )
+        env_propagation = getattr(self._base_env, "propagation", None)
+        if not self._fast and env_propagation not in (None, propagation):
+            raise ValueError(
+                f"planning through {type(model_env).__name__} steps the ModelEnv with its own "
+                f"propagation={env_propagation!r}, but the planner was given "
+                f"propagation={propagation!r}; build the ModelEnv with "
+                f"propagation={propagation!r} (or plan on the bare ModelEnv)."
             )
         self.disagreement_coef = float(disagreement_coef)
         self.planning_horizon = int(planning_horizon)
@@ -209,17 +276,34 @@ class PETSPlanner(MPCPlannerBase):
         self.optimizer_name = optimizer
         self.warm_start = bool(warm_start)
         self.autocast_dtype = autocast_dtype
+        self.on_nonfinite = on_nonfinite
         self.seed = seed
         self._device = torch.device(model_env.device) if model_env.device is not None else None
         self.generator = torch.Generator(device=self._device or "cpu")
         self.generator.manual_seed(int(seed) if seed is not None else torch.seed() % 2**63)
-        low = spec.space.low.reshape(-1)
-        high = spec.space.high.reshape(-1)
+        # Bounds of one env row: a batch-sized model env repeats them over its batch dims.
+        self.action_dim = int(spec.shape[-1])
+        low = spec.space.low.expand(spec.shape).reshape(-1, self.action_dim)
+        high = spec.space.high.expand(spec.shape).reshape(-1, self.action_dim)
+        if not (bool((low == low[:1]).all()) and bool((high == high[:1]).all())):
+            raise ValueError(
+                "PETSPlanner needs the same action bounds on every row of the model env's batch."
+            )
+        low, high = low[0], high[0]
         if not (torch.isfinite(low).all() and torch.isfinite(high).all() and (high > low).all()):
             raise ValueError(f"action bounds must be finite with high > low, got {low}, {high}.")
-        self.action_dim = int(low.numel())
         self.action_dtype = spec.dtype
-        obs_spec = model_env.observation_spec[observation_key]
+        # MPCPlannerBase projects the output with action_spec: the per-row spec, so that any
+        # input batch shape (not only the model env's batch_size) gets its own action.
+        self.action_spec = Bounded(low, high, (self.action_dim,), device=spec.device,
+                                   dtype=spec.dtype)
+        obs_spec = model_env.observation_spec.get(model_observation_key, None)
+        if obs_spec is None:
+            raise ValueError(
+                f"the model env has no observation {model_observation_key!r} (its keys: "
+                f"{list(model_env.observation_spec.keys(True, True))}); pass "
+                "model_observation_key=<its key> (observation_key names the real env's key)."
+            )
         self.obs_dtype = obs_spec.dtype
         self.obs_dim = int(obs_spec.shape[-1])
         self._low = low.to(self._device, torch.float32)
@@ -248,14 +332,11 @@ class PETSPlanner(MPCPlannerBase):
                 return_mode=return_mode or "best",
                 beta=beta,
                 population_decay=population_decay,
-                keep_elites_fraction=keep_elites_fraction,
+                keep_top_fraction=keep_top_fraction,
                 **common,
             )
-        self._step_takes_propagation = (
-            "propagation" in inspect.signature(model_env.step_tensors).parameters
-        )
         self._plan: torch.Tensor | None = None  # [B, H, A] normalised
-        self._elites: torch.Tensor | None = None  # [B, K, H, A] normalised (iCEM)
+        self._top: torch.Tensor | None = None  # [B, K, H, A] normalised (iCEM's carry-over)
         self.last_info: dict[str, Any] = {}
         self.total_model_rows = 0
 
@@ -263,7 +344,7 @@ class PETSPlanner(MPCPlannerBase):
     def reset(self) -> None:
         """Forget the warm start (call at every episode start)."""
         self._plan = None
-        self._elites = None
+        self._top = None
 
     def settings(self) -> dict[str, Any]:
         """The constructor settings (JSON-friendly) that reproduce this planner's behaviour."""
@@ -286,13 +367,14 @@ class PETSPlanner(MPCPlannerBase):
             min_std=opt.min_std,
             return_mode=opt.return_mode,
             warm_start=self.warm_start,
+            on_nonfinite=self.on_nonfinite,
             seed=self.seed,
         )
         if isinstance(opt, ICEMOptimizer):
             out.update(
                 beta=opt.beta,
                 population_decay=opt.population_decay,
-                keep_elites_fraction=opt.keep_elites_fraction,
+                keep_top_fraction=opt.keep_top_fraction,
             )
         return out
 
@@ -305,7 +387,13 @@ class PETSPlanner(MPCPlannerBase):
         return (2.0 * (action.to(self._low.dtype) - self._low) / (self._high - self._low)) - 1.0
 
     # -- scoring -----------------------------------------------------------------------------
-    def _initial_members(self, n_rows: int) -> torch.Tensor:
+    def _elite_ids(self) -> torch.Tensor:
+        # Long [E_elite]: the members particles are spread over ([0] without an ensemble).
+        if not self._has_members:
+            return torch.zeros(1, dtype=torch.long, device=self._device)
+        return self._base_env.elite_ids.to(self._device, torch.long)
+
+    def _initial_members(self, n_rows: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Member id per particle row for ``n_rows = B * N * P`` rows (and ``[P]`` ids)."""
         elites = self._elite_ids()
         # Even split of each candidate's particles over the elites, rotated by a random
@@ -315,20 +403,6 @@ class PETSPlanner(MPCPlannerBase):
             (torch.arange(self.num_particles, device=elites.device) + offset) % elites.numel()
         ]
         return per_particle.repeat(n_rows // self.num_particles), per_particle
-
-    def _model_step(self, obs, action, member, done):
-        if self._step_takes_propagation:
-            return self.env.step_tensors(obs, action, member, done, propagation=self.propagation)
-        # ModelEnv.step_tensors reads the env's own ``propagation``; the planner's choice
-        # wins for the duration of the call.
-        env_prop = getattr(self.env, "propagation", None)
-        if env_prop is None or env_prop == self.propagation:
-            return self.env.step_tensors(obs, action, member, done)
-        self.env.propagation = self.propagation
-        try:
-            return self.env.step_tensors(obs, action, member, done)
-        finally:
-            self.env.propagation = env_prop
 
     def particle_returns(
         self, obs: torch.Tensor, actions: torch.Tensor
@@ -343,73 +417,114 @@ class PETSPlanner(MPCPlannerBase):
             ``(returns [B, N, P], members [P])``: float32 returns and the starting member of
             each particle (TS∞: its member for the whole horizon).
         """
+        if not self._fast:
+            return self._rollout_env(obs, actions, obs.shape[:1])
         returns, members, _ = self._rollout(obs, actions, with_disagreement=False)
         return returns, members
 
     def _rollout(
         self, obs: torch.Tensor, actions: torch.Tensor, with_disagreement: bool
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        # particle_returns plus, with ``with_disagreement``, the summed disagreement [B, N]
-        # along each candidate's nominal (elite-mean) trajectory.
+        # The fast path: particle_returns plus, with ``with_disagreement``, the summed
+        # disagreement [B, N] along each candidate's nominal (elite-mean) trajectory.
         b, n, h, a = actions.shape
         p = self.num_particles
         rows = b * n * p
+        env = self._base_env
         state = obs[:, None, None, :].expand(b, n, p, obs.shape[-1]).reshape(rows, -1)
         member, particle_members = self._initial_members(rows)
         done = torch.zeros(rows, dtype=torch.bool, device=obs.device)
         returns = torch.zeros(rows, dtype=torch.float32, device=obs.device)
         act = actions.to(self.obs_dtype)
+        dtype = self.autocast_dtype
         penalty = None
         if with_disagreement:
             nominal = obs[:, None, :].expand(b, n, obs.shape[-1]).reshape(b * n, -1)
             nominal_done = torch.zeros(b * n, dtype=torch.bool, device=obs.device)
             penalty = torch.zeros(b * n, dtype=torch.float32, device=obs.device)
-        with self._autocast():
-            for t in range(h):
-                step_action = act[:, :, None, t, :].expand(b, n, p, a).reshape(rows, a)
-                state, reward, terminated, member = self._model_step(
-                    state, step_action, member, done
+        for t in range(h):
+            step_action = act[:, :, None, t, :].expand(b, n, p, a).reshape(rows, a)
+            state, reward, terminated, member = env.step_tensors(
+                state, step_action, member, done, propagation=self.propagation, dtype=dtype
+            )
+            reward = reward.reshape(rows).float()
+            # Dead particles add nothing (also if the model returned NaN for them).
+            returns = returns + torch.where(done, torch.zeros_like(reward), reward)
+            done = done | terminated.reshape(rows).to(torch.bool)
+            state = state.to(self.obs_dtype)
+            if penalty is not None:
+                nominal, _, term, spread = env.nominal_step(
+                    nominal, act[:, :, t, :].reshape(b * n, a), nominal_done, dtype=dtype
                 )
-                reward = reward.reshape(rows).float()
-                # Dead particles add nothing (also if the model returned NaN for them).
-                returns = returns + torch.where(done, torch.zeros_like(reward), reward)
-                done = done | terminated.reshape(rows).to(torch.bool)
-                state = state.to(self.obs_dtype)
-                if penalty is not None:
-                    nominal, _, term, spread = self.env.nominal_step(
-                        nominal, act[:, :, t, :].reshape(b * n, a), nominal_done
-                    )
-                    penalty = penalty + spread.reshape(b * n).float()
-                    nominal_done = nominal_done | term.reshape(b * n).to(torch.bool)
-                    nominal = nominal.to(self.obs_dtype)
+                penalty = penalty + spread.reshape(b * n).float()
+                nominal_done = nominal_done | term.reshape(b * n).to(torch.bool)
+                nominal = nominal.to(self.obs_dtype)
         self.total_model_rows += rows * h
         if penalty is not None:
             self.total_model_rows += b * n * h * self._elite_ids().numel()
             penalty = penalty.view(b, n)
         return returns.view(b, n, p), particle_members, penalty
 
-    def _elite_ids(self) -> torch.Tensor:
-        # The model's elite member ids (long [E_elite]); [0] for an env without an ensemble.
-        elites = getattr(getattr(self.env, "dynamics_model", None), "elite_indices", None)
-        if elites is None:
-            elites = torch.zeros(1, dtype=torch.long)
-        return elites.to(self._device or "cpu", torch.long)
+    def _rollout_env(
+        self, obs: torch.Tensor, actions: torch.Tensor, batch_shape: torch.Size
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        # The tensordict path: reset and roll out the (transformed) env itself, so that every
+        # transform on it acts on the particles as it would on any rollout.
+        b, n, h, a = actions.shape
+        p = self.num_particles
+        rows = b * n * p
+        env = self.env
+        env_batch = tuple(env.batch_size)
+        if tuple(batch_shape[: len(env_batch)]) != env_batch:
+            raise ValueError(
+                f"the model env has batch_size {env_batch}, but the observation's batch shape is "
+                f"{tuple(batch_shape)}; it must start with the env's batch_size (or plan on a "
+                "model env with batch_size=())."
+            )
+        if env.batch_locked:
+            raise ValueError(
+                f"{type(env).__name__} is batch-locked: candidates x particles cannot be added "
+                "as a batch dim. Plan on a ModelEnv (never batch-locked)."
+            )
+        lead = (*batch_shape, n * p)
+        start = obs[:, None, :].expand(b, n * p, self.obs_dim).reshape(*lead, self.obs_dim)
+        td = TensorDict({self.model_observation_key: start}, batch_size=lead,
+                        device=self._device)
+        member, particle_members = self._initial_members(rows)
+        if self._has_members:
+            td.set("member", member.reshape(lead))
+        act = actions[:, :, None].expand(b, n, p, h, a).reshape(*lead, h, a)
+        policy = _ActionSequence(act.to(self.action_dtype), self.action_key)
+        with self._autocast():
+            td = env.reset(td)
+            roll = env.rollout(h, policy, tensordict=td, auto_reset=False,
+                               break_when_any_done=False)
+        reward = roll.get(("next", env.reward_key)).reshape(rows, h).float()
+        done = torch.zeros(rows, h, dtype=torch.bool, device=reward.device)
+        for key in env.done_keys:
+            done = done | roll.get(("next", key)).reshape(rows, h).to(torch.bool)
+        # A particle's reward counts up to and including its first done step.
+        before = torch.cat([torch.zeros_like(done[:, :1]), done[:, :-1]], dim=1).cummax(1).values
+        returns = torch.where(before, torch.zeros_like(reward), reward).sum(1)
+        self.total_model_rows += rows * h
+        return returns.view(b, n, p), particle_members
 
     def _autocast(self) -> contextlib.AbstractContextManager:
         if self.autocast_dtype is None:
             return contextlib.nullcontext()
-        dyn = getattr(self.env, "dynamics_model", None)
-        if dyn is not None and hasattr(dyn, "sample_dtype"):
-            # Only the ensemble calls should run in low precision, not the task's reward or
-            # the state update, so the choice goes through the model's sample_dtype.
-            return _swapped(dyn, "sample_dtype", self.autocast_dtype)
         device_type = self._device.type if self._device is not None else "cpu"
         return torch.autocast(device_type, dtype=self.autocast_dtype)
 
-    def _score_fn(self, obs: torch.Tensor):
+    def _score_fn(self, obs: torch.Tensor, batch_shape: torch.Size):
         def score(u: torch.Tensor) -> torch.Tensor:
-            with_disagreement = self.disagreement_coef > 0.0
-            returns, members, penalty = self._rollout(obs, self.to_env_units(u), with_disagreement)
+            actions = self.to_env_units(u)
+            penalty = None
+            if self._fast:
+                returns, members, penalty = self._rollout(
+                    obs, actions, with_disagreement=self.disagreement_coef > 0.0
+                )
+            else:
+                returns, members = self._rollout_env(obs, actions, batch_shape)
             score = self.objective(returns, members if self.objective.needs_members else None)
             if penalty is not None:
                 score = sanitize_scores(score - self.disagreement_coef * penalty)
@@ -435,53 +550,81 @@ class PETSPlanner(MPCPlannerBase):
         h, a = self.planning_horizon, self.action_dim
         centre = torch.zeros(batch, h, a, dtype=torch.float32, device=self._device)
         if not self.warm_start or self._plan is None or self._plan.shape[0] != batch:
-            self._elites = None
+            self._top = None
             return centre
         shifted = torch.cat([self._plan[:, 1:], torch.zeros_like(self._plan[:, :1])], dim=1)
         rows = self._reset_rows(td, batch)
         if rows is not None and rows.any():
             shifted = torch.where(rows[:, None, None], centre, shifted)
-            if self._elites is not None and isinstance(self.optimizer, ICEMOptimizer):
-                fresh = self.optimizer._sample(
-                    centre, torch.full_like(centre, self.optimizer.init_std), self._elites.shape[1]
+            if self._top is not None and isinstance(self.optimizer, ICEMOptimizer):
+                fresh = self.optimizer.sample(
+                    centre, torch.full_like(centre, self.optimizer.init_std), self._top.shape[1]
                 )
-                self._elites = torch.where(rows[:, None, None, None], fresh, self._elites)
+                self._top = torch.where(rows[:, None, None, None], fresh, self._top)
         return shifted
 
     # -- MPCPlannerBase API --------------------------------------------------------------------
     def planning(self, td: TensorDictBase) -> torch.Tensor:
         """The first action ``[*td.batch_size, A]`` of the optimised sequence (env units)."""
         start = time.perf_counter()
-        obs = td.get(self.observation_key)
+        obs = td.get(self.observation_key, None)
+        if obs is None:
+            raise KeyError(
+                f"PETSPlanner reads the real observation from {self.observation_key!r}, which "
+                f"the input lacks (keys: {list(td.keys(True, True))}); pass "
+                "observation_key=<the real env's key>."
+            )
         if obs.shape[-1] != self.obs_dim:
             raise ValueError(
-                f"observation has last dim {obs.shape[-1]}, the model expects {self.obs_dim}."
+                f"observation {self.observation_key!r} has last dim {obs.shape[-1]}, the model "
+                f"env's {self.model_observation_key!r} has {self.obs_dim}. For a goal env from "
+                "a plain GymEnv, flatten its goal keys first (torchrl_mbrl.envs.FlattenGoal) and "
+                "pass observation_key=<the flattened key>."
             )
         batch_shape = obs.shape[:-1]
         obs = obs.reshape(-1, self.obs_dim).to(device=self._device, dtype=self.obs_dtype)
         if not torch.isfinite(obs).all():
-            raise ValueError("PETSPlanner got a non-finite observation; check the env/wrappers.")
+            raise NonFiniteError(
+                "PETSPlanner got a non-finite observation; check the env/wrappers."
+            )
         batch = obs.shape[0]
         init_mean = self._initial_mean(td, batch)
         prev = None
-        if isinstance(self.optimizer, ICEMOptimizer) and self._elites is not None:
-            prev = self.optimizer.shift_elites(self._elites)
+        if isinstance(self.optimizer, ICEMOptimizer) and self._top is not None:
+            prev = self.optimizer.shift_top_candidates(self._top)
         rows_before = self.total_model_rows
         with torch.no_grad():
             result: OptimResult = self.optimizer.optimize(
-                self._score_fn(obs), init_mean, prev_elites=prev
+                self._score_fn(obs, batch_shape), init_mean, prev_top=prev
             )
-        solution = torch.nan_to_num(result.solution, nan=0.0).clamp(-1.0, 1.0)
+        solution = result.solution.clamp(-1.0, 1.0)
+        failed = ~torch.isfinite(result.best_score)
+        if bool(failed.any()):
+            message = (
+                f"PETSPlanner: every candidate's score was non-finite on {int(failed.sum())} of "
+                f"{batch} batch rows ({result.num_evaluated} candidates each): the model's "
+                "rollouts are NaN/inf (NaN weights, or states far outside the training data)."
+            )
+            if self.on_nonfinite == "raise":
+                raise NonFiniteError(
+                    message + " Refit the model on finite data, or pass "
+                    "on_nonfinite='previous_plan' to execute the previous plan instead."
+                )
+            warnings.warn(message + " Executing the previous plan (shifted).", RuntimeWarning,
+                          stacklevel=3)
+            solution = torch.where(failed[:, None, None], init_mean, solution)
         self._plan = solution.detach()
-        self._elites = result.elites.detach()
+        self._top = result.top_candidates.detach()
         action = self.to_env_units(solution[:, 0]).clamp(self._low, self._high)
         self.last_info = dict(
             plan_time_s=time.perf_counter() - start,
             num_evaluated=result.num_evaluated,
             model_rows=self.total_model_rows - rows_before,
             best_score=_to_float(result.best_score),
-            elite_score_mean=_to_float(result.elite_score_mean),
+            top_score_mean=_to_float(result.top_score_mean),
             proposal_std=float(result.std.mean()),
+            path="step_tensors" if self._fast else "rollout",
+            fallback_rows=int(failed.sum()),
         )
         return action.reshape(*batch_shape, self.action_dim).to(self.action_dtype)
 
@@ -489,14 +632,34 @@ class PETSPlanner(MPCPlannerBase):
         return ", ".join(f"{k}={v!r}" for k, v in self.settings().items())
 
 
-@contextlib.contextmanager
-def _swapped(obj: Any, name: str, value: Any) -> Iterator[None]:
-    old = getattr(obj, name)
-    setattr(obj, name, value)
-    try:
-        yield
-    finally:
-        setattr(obj, name, old)
+def _unwrap(env: EnvBase) -> tuple[EnvBase, bool]:
+    # (the env under any TransformedEnv layers, whether a transform is stacked on it)
+    stacked = False
+    while isinstance(env, TransformedEnv):
+        stacked = stacked or len(env.transform) > 0
+        env = env.base_env
+    return env, stacked
+
+
+class _ActionSequence:
+    """Policy for ``env.rollout`` that writes step ``t`` of precomputed sequences at call ``t``.
+
+    Args:
+        actions (Tensor): ``[*batch, H, A]``.
+        action_key (NestedKey): where the action is written.
+    """
+
+    def __init__(self, actions: torch.Tensor, action_key: Any) -> None:
+        self.actions = actions
+        self.action_key = action_key
+        self.t = 0
+
+    def __call__(self, td: TensorDictBase) -> TensorDictBase:
+        if self.t >= self.actions.shape[-2]:
+            raise RuntimeError("the rollout asked for more steps than the planning horizon")
+        td.set(self.action_key, self.actions[..., self.t, :])
+        self.t += 1
+        return td
 
 
 def _to_float(x: torch.Tensor) -> float:

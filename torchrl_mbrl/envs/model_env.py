@@ -54,6 +54,9 @@ class ModelEnv(ModelBasedEnvBase):
     the elites. With ``initial_obs``, ``env.rollout(n)`` and ``check_env_specs(env)`` work
     out of the box. A terminated row stays terminated: its observation is frozen and its
     reward is 0 from then on; the env never auto-resets (:meth:`maybe_reset` is a no-op).
+    Under a ``TransformedEnv``, ``rollout`` uses TorchRL's own ``maybe_reset``, which restarts
+    done rows from fresh start states (``initial_obs``), as for any TorchRL env;
+    :class:`~torchrl_mbrl.planners.PETSPlanner` steps such envs without auto-resets.
     :meth:`step` casts the observation and action to float32 and raises
     :class:`~torchrl_mbrl.checks.NonFiniteError` when the model produces a non-finite next
     observation or reward (a diverged or NaN model must not look like a plausible one).
@@ -136,13 +139,7 @@ class ModelEnv(ModelBasedEnvBase):
         self._gen.manual_seed(
             int(seed) if seed is not None else int(torch.randint(2**62, ()).item())
         )
-        # allow_done_after_reset: a terminated particle stays done through a partial reset.
-        super().__init__(
-            dynamics_model,
-            device=device,
-            batch_size=torch.Size(batch_size),
-            allow_done_after_reset=True,
-        )
+        super().__init__(dynamics_model, device=device, batch_size=torch.Size(batch_size))
         self.dynamics_model = dynamics_model
         self.task = task
         self.propagation = propagation
@@ -363,10 +360,6 @@ class ModelEnv(ModelBasedEnvBase):
         if member is None or member.shape != batch:
             member = self.dynamics_model.sample_members(batch, self._gen)
         terminated = torch.zeros(*batch, 1, dtype=torch.bool, device=self.device)
-        if tensordict is not None and "_reset" in tensordict.keys():
-            # A partial reset from rollout's maybe_reset (e.g. under a TransformedEnv, whose
-            # maybe_reset is EnvBase's): terminated particles stay absorbing.
-            terminated = tensordict.get("terminated", terminated).to(torch.bool)
         return TensorDict(
             {
                 "observation": obs,

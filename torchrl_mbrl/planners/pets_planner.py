@@ -11,7 +11,8 @@ from typing import TYPE_CHECKING, Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded
-from torchrl.envs import TransformedEnv
+from torchrl.envs import Compose, TransformedEnv
+from torchrl.envs.utils import step_mdp
 from torchrl.modules.planners import MPCPlannerBase
 
 from torchrl_mbrl.checks import NonFiniteError
@@ -48,11 +49,13 @@ class PETSPlanner(MPCPlannerBase):
     :meth:`ModelEnv.step_tensors` directly, without tensordicts (the fast path). Over a
     ``TransformedEnv`` with any transform stacked on the model env (a reward transform,
     ``StepCounter``, ...), or over any other TorchRL env, they go through ``env.reset`` and
-    ``env.rollout`` as TorchRL's ``CEMPlanner`` does, so every transform is honoured; the
-    particles are then rows of a ``[*batch, candidates * particles]`` tensordict and, for a
-    ``ModelEnv`` underneath, their members are set through its ``"member"`` state. A model
-    env with a ``batch_size`` works on both paths (the observation batch must start with it
-    on the tensordict path).
+    ``env.step`` (no auto-resets: a particle's return stops at its first done step), so every
+    transform is honoured; the particles are then rows of a ``[*batch, candidates *
+    particles]`` tensordict and, for a ``ModelEnv`` underneath, their members are set
+    through its ``"member"`` state. A model env with a ``batch_size`` (any observation batch
+    is flattened into the particle rows) is planned on the fast path; the tensordict path
+    needs ``batch_size=()``, since TorchRL steps a batch-sized env only with tensordicts of
+    exactly that batch size.
 
     The candidate score is the ``objective`` over particle returns; ``"mean"`` is PETS
     (risk-neutral). ``"mean_std"``, ``"cvar"``, ``"worst"`` and ``epistemic_coef`` are
@@ -159,9 +162,9 @@ class PETSPlanner(MPCPlannerBase):
         planner)``) or of a torchrl ``Collector``, the planner reads ``"observation"`` and
         writes ``"action"``. A transform on the model env is planned through:
 
-        >>> from torchrl.envs import RewardScaling, TransformedEnv
-        >>> negated = TransformedEnv(model_env, RewardScaling(loc=0.0, scale=-1.0))
-        >>> planner = PETSPlanner(negated, planning_horizon=5, optim_steps=2,
+        >>> from torchrl.envs import StepCounter, TransformedEnv
+        >>> counted = TransformedEnv(model_env, StepCounter())
+        >>> planner = PETSPlanner(counted, planning_horizon=5, optim_steps=2,
         ...                       num_candidates=20, top_k=4, num_particles=4, seed=0)
         >>> _ = planner(TensorDict({"observation": torch.zeros(3)}, []))
         >>> planner.last_info["path"]
@@ -256,6 +259,13 @@ class PETSPlanner(MPCPlannerBase):
         if self.objective.needs_members and not self._has_members:
             raise ValueError(
                 "epistemic_coef != 0 needs particles with ensemble members (a ModelEnv)."
+            )
+        if not self._fast and tuple(model_env.batch_size) != ():
+            raise ValueError(
+                f"planning through {type(model_env).__name__} adds candidates x particles as "
+                f"a batch dim, but the env has batch_size={tuple(model_env.batch_size)} (TorchRL "
+                "steps such an env only with tensordicts of exactly that batch size); build "
+                "the ModelEnv with batch_size=() (any observation batch still works)."
             )
         env_propagation = getattr(self._base_env, "propagation", None)
         if not self._fast and env_propagation not in (None, propagation):
@@ -468,19 +478,13 @@ class PETSPlanner(MPCPlannerBase):
     def _rollout_env(
         self, obs: torch.Tensor, actions: torch.Tensor, batch_shape: torch.Size
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        # The tensordict path: reset and roll out the (transformed) env itself, so that every
-        # transform on it acts on the particles as it would on any rollout.
+        # The tensordict path: reset and step the (transformed) env itself, so that every
+        # transform acts on the particles as it would on any rollout. No auto-resets (a
+        # TransformedEnv's rollout would restart done rows): returns stop at the first done.
         b, n, h, a = actions.shape
         p = self.num_particles
         rows = b * n * p
         env = self.env
-        env_batch = tuple(env.batch_size)
-        if tuple(batch_shape[: len(env_batch)]) != env_batch:
-            raise ValueError(
-                f"the model env has batch_size {env_batch}, but the observation's batch shape is "
-                f"{tuple(batch_shape)}; it must start with the env's batch_size (or plan on a "
-                "model env with batch_size=())."
-            )
         if env.batch_locked:
             raise ValueError(
                 f"{type(env).__name__} is batch-locked: candidates x particles cannot be added "
@@ -493,19 +497,27 @@ class PETSPlanner(MPCPlannerBase):
         member, particle_members = self._initial_members(rows)
         if self._has_members:
             td.set("member", member.reshape(lead))
-        act = actions[:, :, None].expand(b, n, p, h, a).reshape(*lead, h, a)
-        policy = _ActionSequence(act.to(self.action_dtype), self.action_key)
+        # Every other declared state entry (e.g. RewardSum's episode_reward) starts at zero
+        # with the particles' batch: some transforms would otherwise build it at the env's
+        # batch size in reset, which an unbatched env does not have.
+        for key, spec in env.state_spec.items(True, True):
+            if key not in td.keys(True, True):
+                td.set(key, spec.zero(torch.Size(lead)))
+        act = actions[:, :, None].expand(b, n, p, h, a).reshape(*lead, h, a).to(self.action_dtype)
+        returns = torch.zeros(rows, dtype=torch.float32, device=self._device)
+        done = torch.zeros(rows, dtype=torch.bool, device=self._device)
         with self._autocast():
             td = env.reset(td)
-            roll = env.rollout(h, policy, tensordict=td, auto_reset=False,
-                               break_when_any_done=False)
-        reward = roll.get(("next", env.reward_key)).reshape(rows, h).float()
-        done = torch.zeros(rows, h, dtype=torch.bool, device=reward.device)
-        for key in env.done_keys:
-            done = done | roll.get(("next", key)).reshape(rows, h).to(torch.bool)
-        # A particle's reward counts up to and including its first done step.
-        before = torch.cat([torch.zeros_like(done[:, :1]), done[:, :-1]], dim=1).cummax(1).values
-        returns = torch.where(before, torch.zeros_like(reward), reward).sum(1)
+            for t in range(h):
+                td.set(self.action_key, act[..., t, :])
+                td = env.step(td)
+                reward = td.get(("next", env.reward_key)).reshape(rows).float()
+                # A particle's reward counts up to and including its first done step.
+                returns = returns + torch.where(done, torch.zeros_like(reward), reward)
+                for key in env.done_keys:
+                    done = done | td.get(("next", key)).reshape(rows).to(torch.bool)
+                td = step_mdp(td, reward_keys=env.reward_keys, done_keys=env.done_keys,
+                              action_keys=env.action_keys)
         self.total_model_rows += rows * h
         return returns.view(b, n, p), particle_members
 
@@ -636,30 +648,10 @@ def _unwrap(env: EnvBase) -> tuple[EnvBase, bool]:
     # (the env under any TransformedEnv layers, whether a transform is stacked on it)
     stacked = False
     while isinstance(env, TransformedEnv):
-        stacked = stacked or len(env.transform) > 0
+        empty = isinstance(env.transform, Compose) and len(env.transform) == 0
+        stacked = stacked or not empty
         env = env.base_env
     return env, stacked
-
-
-class _ActionSequence:
-    """Policy for ``env.rollout`` that writes step ``t`` of precomputed sequences at call ``t``.
-
-    Args:
-        actions (Tensor): ``[*batch, H, A]``.
-        action_key (NestedKey): where the action is written.
-    """
-
-    def __init__(self, actions: torch.Tensor, action_key: Any) -> None:
-        self.actions = actions
-        self.action_key = action_key
-        self.t = 0
-
-    def __call__(self, td: TensorDictBase) -> TensorDictBase:
-        if self.t >= self.actions.shape[-2]:
-            raise RuntimeError("the rollout asked for more steps than the planning horizon")
-        td.set(self.action_key, self.actions[..., self.t, :])
-        self.t += 1
-        return td
 
 
 def _to_float(x: torch.Tensor) -> float:

@@ -43,10 +43,13 @@ def tiny_model(task: Task, seed: int = 0, device: str | torch.device = "cpu") ->
                          hidden_sizes=(16,), seed=seed, device=device)
 
 
-def task_env(task_id: str, batch_size=(), seed: int = 0, **kwargs) -> ModelEnv:
+def task_env(task_id: str, batch_size=(), seed: int = 0, starts: bool = True,
+             **kwargs) -> ModelEnv:
+    """A ModelEnv for a registered task; ``starts``: with 8 random ``initial_obs`` rows."""
     task = get_task(task_id)
-    starts = torch.randn(8, task.obs_dim, generator=torch.Generator().manual_seed(seed))
-    kwargs.setdefault("initial_obs", starts)
+    if starts:
+        kwargs["initial_obs"] = torch.randn(8, task.obs_dim,
+                                            generator=torch.Generator().manual_seed(seed))
     return ModelEnv(tiny_model(task, seed), task, action_low=-1.0, action_high=1.0,
                     batch_size=batch_size, seed=seed, **kwargs)
 
@@ -128,7 +131,7 @@ class TestCheckEnvSpecs:
     def test_check_env_specs_with_plain_start_observation(self, batch_size) -> None:
         # item 5: a tensordict holding only start observations (no reset) used to fail with
         # "The sets of keys in the tensordicts to stack are exclusive".
-        env = task_env("Pendulum-v1", batch_size, initial_obs=None)
+        env = task_env("Pendulum-v1", batch_size, starts=False)
         check_env_specs(env, tensordict=TensorDict({"observation": torch.zeros(
             *batch_size, 3)}, batch_size))
 
@@ -143,7 +146,7 @@ class TestModelEnvState:
     def test_transforms_keep_given_start_observation(self) -> None:
         # item 1: StepCounter used to drop the start states (state_spec was empty).
         for name in ("StepCounter", "InitTracker", "RewardSum"):
-            env = TransformedEnv(task_env("Pendulum-v1", (2,), initial_obs=None), transform(name))
+            env = TransformedEnv(task_env("Pendulum-v1", (2,), starts=False), transform(name))
             start = torch.tensor([[0.3, -0.2, 0.1], [1.0, 0.0, 2.0]])
             members = torch.tensor([0, 1])
             td = env.reset(TensorDict({"observation": start, "member": members}, [2]))
@@ -246,8 +249,8 @@ class TestPETSPlannerOverTorchRL:
         negated_env = TransformedEnv(toy_env(toy_model), negate)
         planner = small_planner(negated_env, **kw)
         negated = planner(obs.clone())["action"]
-        assert planner.last_info["path"] == "rollout"
         assert float(plain) < -0.3 and float(negated) > 0.3, (plain, negated)
+        assert planner.last_info["path"] == "rollout"
 
     def test_identity_transform_plans_the_same_as_the_fast_path(self, toy_model) -> None:
         obs = TensorDict({"observation": torch.tensor([[0.4, -0.1], [-0.2, 0.3]])}, [2])
@@ -297,7 +300,7 @@ class TestPETSPlannerOverTorchRL:
         pytest.importorskip("gymnasium_robotics")
         import gymnasium_robotics  # noqa: F401  (registers the Fetch envs)
 
-        model_env = task_env("FetchReachDense-v4")
+        model_env = task_env("FetchReachDense-v4", starts=False)
         real = TransformedEnv(GymEnv("FetchReachDense-v4"), FlattenGoal())
         real.set_seed(0)
         raw = GymEnv("FetchReachDense-v4")
@@ -353,7 +356,7 @@ class TestTorchRLPlannersOverModelEnv:
         # item 3: "Input dtypes must be the same" as the policy of GymEnv(InvertedPendulum-v5)
         from torchrl.modules.planners import CEMPlanner
 
-        env = task_env("InvertedPendulum-v5")
+        env = task_env("InvertedPendulum-v5", starts=False)
         planner = CEMPlanner(env, planning_horizon=3, optim_steps=2, num_candidates=8, top_k=2)
         real = GymEnv("InvertedPendulum-v5")
         assert real.observation_spec["observation"].dtype == torch.float64

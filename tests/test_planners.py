@@ -462,3 +462,41 @@ class TestPETSPlanner:
         env2 = small_model_env()
         a2 = small_planner(env2, seed=3)(obs.clone())["action"]
         torch.testing.assert_close(a1, a2)
+
+
+class TestTopCandidatesRename:
+    """CEM's "elites" are "top candidates" now; the old names still work, with a warning."""
+
+    def test_deprecated_aliases(self):
+        with pytest.warns(DeprecationWarning, match="keep_top_fraction"):
+            opt = ICEMOptimizer(1, 4, num_candidates=16, top_k=4, optim_steps=2,
+                                keep_elites_fraction=0.5,
+                                generator=torch.Generator().manual_seed(0))
+        assert opt.keep_top_fraction == 0.5 and opt.num_kept == 2
+        res = opt.optimize(lambda u: -u.pow(2).sum((-1, -2)), torch.zeros(1, 4, 1))
+        with pytest.warns(DeprecationWarning, match="top_candidates"):
+            assert res.elites is res.top_candidates
+        with pytest.warns(DeprecationWarning, match="top_score_mean"):
+            assert torch.equal(res.elite_score_mean, res.top_score_mean)
+        with pytest.warns(DeprecationWarning, match="prev_top"):
+            opt.optimize(lambda u: -u.pow(2).sum((-1, -2)), torch.zeros(1, 4, 1),
+                         prev_elites=opt.shift_top_candidates(res.top_candidates))
+        with pytest.raises(TypeError, match="unexpected keyword"):
+            opt.optimize(lambda u: -u.pow(2).sum((-1, -2)), torch.zeros(1, 4, 1), prev=None)
+        with pytest.warns(DeprecationWarning, match="keep_top_fraction"):
+            planner = small_planner(double_integrator(), optimizer="icem",
+                                    keep_elites_fraction=0.25)
+        assert planner.settings()["keep_top_fraction"] == 0.25
+
+    def test_cli_flag(self):
+        from torchrl_mbrl.pets import _parser
+
+        assert _parser().parse_args(["--top-candidates", "7"]).top_k == 7
+        old = _parser().parse_args(["--elites", "3"])
+        assert old.elites_deprecated == 3 and old.top_k is None
+
+    def test_optimizer_sampling_is_public(self):
+        opt = CEMOptimizer(2, 3, num_candidates=8, top_k=2,
+                           generator=torch.Generator().manual_seed(0))
+        draws = opt.sample(torch.zeros(4, 3, 2), torch.full((4, 3, 2), 0.5), 6)
+        assert draws.shape == (4, 6, 3, 2) and draws.abs().max() <= 1.0

@@ -17,6 +17,14 @@ Usage::
 
     python examples/benchmarks/pets_latency.py --threads 2 --repeats 3 \
         --out examples/benchmarks/results/pets_latency.md
+
+Old versus new code, side by side in one run (``--compare``): each round starts one worker
+process per source tree (``PYTHONPATH=<tree>``, this file's ``--worker`` mode, which uses
+only API both trees share) and alternates them, so both see the same machine load::
+
+    git worktree add /tmp/lat_base <old commit>
+    python examples/benchmarks/pets_latency.py --compare /tmp/lat_base . --rounds 4 \
+        --threads 1 --variants fp32,bf16
 """
 
 from __future__ import annotations
@@ -24,6 +32,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import itertools
+import json
 import os
 import platform
 import statistics
@@ -83,6 +92,84 @@ def flops_per_row(model: DynamicsModel, hidden: tuple[int, ...]) -> int:
     return 2 * sum(a * b for a, b in itertools.pairwise(sizes))
 
 
+def build_planner(env_id: str, variant: str, settings: dict) -> tuple[PETSPlanner, TensorDict]:
+    """The reference-setting planner (public API only, so that old trees run it too)."""
+    task = get_task(env_id)
+    model = DynamicsModel(task.obs_dim, task.action_dim, task=task, num_members=7,
+                          num_elites=5, hidden_sizes=(200, 200, 200, 200), seed=0)
+    model.ensemble.set_elites([0, 1, 2, 3, 4])
+    low = -torch.ones(task.action_dim)
+    menv = ModelEnv(model, task, action_low=low, action_high=-low, seed=0)
+    kwargs = {"autocast_dtype": torch.bfloat16} if variant == "bf16" else {}
+    planner = PETSPlanner(menv, seed=0, **settings, **kwargs)
+    return planner, TensorDict({"observation": torch.zeros(task.obs_dim)}, [])
+
+
+def worker(args: argparse.Namespace) -> None:
+    """Time ``--repeats`` planner calls of each variant; print one JSON line per variant."""
+    import torchrl_mbrl
+
+    torch.set_num_threads(args.threads)
+    settings = dict(REF, num_candidates=args.candidates, top_k=args.candidates // 10,
+                    num_particles=args.particles)
+    for variant in [v.strip() for v in args.variants.split(",") if v.strip()]:
+        planner, td = build_planner(args.env, variant, settings)
+        planner(td.clone())  # warm-up
+        walls, cpus = [], []
+        for _ in range(args.repeats):
+            w, c = time.perf_counter(), time.process_time()
+            planner(td.clone())
+            walls.append(time.perf_counter() - w)
+            cpus.append(time.process_time() - c)
+        print(json.dumps(dict(variant=variant, walls=walls, cpus=cpus,
+                              src=os.path.dirname(os.path.dirname(torchrl_mbrl.__file__)))),
+              flush=True)
+
+
+def compare(args: argparse.Namespace) -> None:
+    """Alternate worker processes over the source trees in ``--compare``; print a table."""
+    trees = [os.path.abspath(t) for t in args.compare]
+    runs: dict[tuple[str, str], dict[str, list[float]]] = {}
+    loads = []
+    script = os.path.abspath(__file__)
+    for rnd in range(args.rounds):
+        order = trees if rnd % 2 == 0 else trees[::-1]  # alternate who goes first
+        for tree in order:
+            load = os.getloadavg()[0]
+            env = dict(os.environ, PYTHONPATH=tree)
+            cmd = [sys.executable, script, "--worker", "--env", args.env, "--threads",
+                   str(args.threads), "--repeats", str(args.repeats), "--variants",
+                   args.variants, "--candidates", str(args.candidates), "--particles",
+                   str(args.particles)]
+            out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
+            for line in out.stdout.splitlines():
+                row = json.loads(line)
+                if os.path.abspath(row["src"]) != tree:
+                    raise RuntimeError(f"worker imported {row['src']}, not {tree}")
+                slot = runs.setdefault((tree, row["variant"]), {"walls": [], "cpus": []})
+                slot["walls"] += row["walls"]
+                slot["cpus"] += row["cpus"]
+            loads.append(load)
+            print(f"round {rnd} {tree}: load {load:.1f}", flush=True)
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    lines = [
+        "| variant | tree | CPU s/action (median) | wall s/action (median) | calls |",
+        "|---|---|---|---|---|",
+    ]
+    for variant in variants:
+        base = None
+        for tree in trees:
+            r = runs[(tree, variant)]
+            cpu, wall = statistics.median(r["cpus"]), statistics.median(r["walls"])
+            rel = "" if base is None else f" ({100 * (cpu / base - 1):+.1f} % vs first)"
+            base = cpu if base is None else base
+            lines.append(f"| {variant} | `{tree}` | {cpu:.3f}{rel} | {wall:.3f} | "
+                         f"{len(r['cpus'])} |")
+    lines.append("")
+    lines.append(f"1-min load average at each worker start: {', '.join(f'{x:.1f}' for x in loads)}")
+    print("\n".join(lines))
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="mbrl/CartPoleSwingUp-v0")
@@ -95,7 +182,16 @@ def main() -> None:
     p.add_argument("--candidates", type=int, default=REF["num_candidates"])
     p.add_argument("--particles", type=int, default=REF["num_particles"])
     p.add_argument("--out", default=None, help="write a markdown results file here")
+    p.add_argument("--compare", nargs="+", default=None, metavar="TREE",
+                   help="source trees to time against each other in alternating worker "
+                        "processes (fp32/bf16 variants only)")
+    p.add_argument("--rounds", type=int, default=4, help="--compare: worker rounds per tree")
+    p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args()
+    if args.worker:
+        return worker(args)
+    if args.compare:
+        return compare(args)
     torch.set_num_threads(args.threads)
     load_before = os.getloadavg()
     task = get_task(args.env)

@@ -91,7 +91,9 @@ class PETSPlanner(MPCPlannerBase):
     Args:
         model_env (EnvBase): a :class:`~torchrl_mbrl.envs.ModelEnv`, a ``TransformedEnv``
             over one, or any TorchRL env with a bounded ``action_spec`` whose ``reset(td)``
-            takes the start state under ``model_observation_key``.
+            takes the start state under ``model_observation_key``. The fast path needs
+            ``step_tensors(obs, action, member, done, *, propagation, dtype)`` and
+            ``elite_ids`` (as :class:`~torchrl_mbrl.envs.ModelEnv` has them).
         planning_horizon (int): ``H``.
         optim_steps (int): CEM iterations per action.
         num_candidates (int): action sequences per iteration (iCEM: of the first iteration).

@@ -153,8 +153,9 @@ def compare(args: argparse.Namespace) -> None:
             print(f"round {rnd} {tree}: load {load:.1f}", flush=True)
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     lines = [
-        "| variant | tree | CPU s/action (median) | wall s/action (median) | calls |",
-        "|---|---|---|---|---|",
+        "| variant | tree | CPU s/action (median) | CPU s/action (min) | wall s/action (median) "
+        "| calls |",
+        "|---|---|---|---|---|---|",
     ]
     for variant in variants:
         base = None
@@ -163,8 +164,8 @@ def compare(args: argparse.Namespace) -> None:
             cpu, wall = statistics.median(r["cpus"]), statistics.median(r["walls"])
             rel = "" if base is None else f" ({100 * (cpu / base - 1):+.1f} % vs first)"
             base = cpu if base is None else base
-            lines.append(f"| {variant} | `{tree}` | {cpu:.3f}{rel} | {wall:.3f} | "
-                         f"{len(r['cpus'])} |")
+            lines.append(f"| {variant} | `{tree}` | {cpu:.3f}{rel} | {min(r['cpus']):.3f} | "
+                         f"{wall:.3f} | {len(r['cpus'])} |")
     lines.append("")
     lines.append(f"1-min load average at each worker start: {', '.join(f'{x:.1f}' for x in loads)}")
     print("\n".join(lines))

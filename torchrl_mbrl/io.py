@@ -17,7 +17,7 @@ import os
 import pickle
 import tempfile
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import IO, Any
 
@@ -28,6 +28,7 @@ __all__ = [
     "atomic_open",
     "atomic_write",
     "check_writable",
+    "checkpoint_version",
     "load_checkpoint",
     "save_checkpoint",
 ]
@@ -135,6 +136,7 @@ def load_checkpoint(
     kind: str,
     loader: str | None = None,
     map_location: str | torch.device = "cpu",
+    required: Sequence[str] = (),
 ) -> dict[str, Any]:
     """Load a file written by :func:`save_checkpoint`, never unpickling arbitrary objects.
 
@@ -146,6 +148,11 @@ def load_checkpoint(
             right loader.
         loader (str, optional): how to name this loader in messages (e.g. ``"PETS.load"``).
         map_location: passed to ``torch.load``.
+        required (sequence of str): top-level entries the caller needs; a file without one
+            raises :class:`CheckpointError` naming the version that saved it.
+
+    A file without the header but with a ``config["algo"]`` entry (written by ``save()``
+    before the header existed, and loadable safely) is read as that algorithm's file.
 
     Raises:
         FileNotFoundError: no such file.
@@ -164,13 +171,18 @@ def load_checkpoint(
         ) from err
     except (RuntimeError, OSError, EOFError, zipfile.BadZipFile) as err:
         raise CheckpointError(
-            f"{str(path)!r} is truncated or corrupt ({size} bytes; torch.load: {err})"
+            f"{str(path)!r} is truncated or corrupt: {_diagnose(path, size)} "
+            f"(torch.load: {str(err).splitlines()[0] if str(err) else type(err).__name__})"
         ) from err
     meta = state.get(_FORMAT_KEY) if isinstance(state, dict) else None
     if not isinstance(meta, dict):
-        raise CheckpointError(
-            f"{str(path)!r} is not a torchrl_mbrl checkpoint (no {_FORMAT_KEY!r} header)"
-        )
+        cfg = state.get("config") if isinstance(state, dict) else None
+        if isinstance(cfg, dict) and isinstance(cfg.get("algo"), str):
+            meta = {"kind": cfg["algo"], "version": "before 0.1.0 (no header)"}
+        else:
+            raise CheckpointError(
+                f"{str(path)!r} is not a torchrl_mbrl checkpoint (no {_FORMAT_KEY!r} header)"
+            )
     if meta.get("kind") != kind:
         hint = _LOADERS.get(str(meta.get("kind")), "its own loader")
         raise CheckpointError(
@@ -178,7 +190,43 @@ def load_checkpoint(
             f"{meta.get('version')}), not a {kind} file: use {hint}"
             + (f" instead of {loader}" if loader else "")
         )
+    missing = [k for k in required if k not in state]
+    if missing:
+        raise CheckpointError(
+            f"{str(path)!r} is a {kind} file saved by torchrl_mbrl {meta.get('version')} "
+            f"without {missing}; this is torchrl_mbrl {_package_version()}, which needs them: "
+            "re-create the file with this version's save()"
+        )
     return state
+
+
+def checkpoint_version(state: dict[str, Any]) -> str | None:
+    """The package version recorded in a state returned by :func:`load_checkpoint`."""
+    meta = state.get(_FORMAT_KEY)
+    return meta.get("version") if isinstance(meta, dict) else None
+
+
+def _diagnose(path: Path, size: int) -> str:
+    # torch files are zip archives: name what is missing or damaged in terms a user can act on.
+    if size == 0:
+        return "the file is empty (0 bytes)"
+    try:
+        with zipfile.ZipFile(path) as zf:
+            expected = sum(i.compress_size for i in zf.infolist())
+            bad = zf.testzip()
+            if bad is not None:
+                return f"zip entry {bad!r} is damaged ({size} bytes on disk)"
+            names = zf.namelist()
+            if not any(n.endswith("data.pkl") for n in names):
+                return f"zip entry 'data.pkl' is missing ({size} bytes on disk)"
+            return f"{size} bytes on disk, entries hold {expected} bytes"
+    except zipfile.BadZipFile:
+        return (
+            f"{size} bytes on disk and no zip end record: the file was cut short (an "
+            "interrupted copy or a full disk) or is not a torch file"
+        )
+    except Exception as err:  # a damaged entry header fails inside zipfile itself
+        return f"{size} bytes on disk, zip entries unreadable ({err})"
 
 
 _LOADERS = {

@@ -12,13 +12,19 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
+import os
+import warnings
 from collections.abc import Sequence
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import torch
 from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 
+from torchrl_mbrl.checks import NonFiniteError
+from torchrl_mbrl.io import load_checkpoint, save_checkpoint
 from torchrl_mbrl.models.ensemble import GaussianEnsemble
 from torchrl_mbrl.models.training import EnsembleTrainer, FitReport, check_finite
 
@@ -134,6 +140,13 @@ class DynamicsModel(nn.Module):
         sample_dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
+        self._init_kwargs: dict[str, Any] = dict(
+            obs_dim=int(obs_dim), action_dim=int(action_dim), num_members=int(num_members),
+            num_elites=int(num_elites), hidden_sizes=[int(h) for h in hidden_sizes],
+            learn_reward=bool(learn_reward), trainer_kwargs=dict(trainer_kwargs or {}),
+            ensemble_kwargs=dict(ensemble_kwargs or {}),
+            sample_dtype=None if sample_dtype is None else str(sample_dtype).split(".")[-1],
+        )
         if sample_dtype not in (None, torch.float32, torch.bfloat16, torch.float16):
             raise ValueError(
                 f"sample_dtype must be None, float32, bfloat16 or float16, got {sample_dtype}."
@@ -152,6 +165,7 @@ class DynamicsModel(nn.Module):
         if seed is None:
             seed = int(torch.randint(2**31, ()).item())
         self.seed = int(seed)
+        self._init_kwargs["seed"] = self.seed
         pre_dim = task.preprocessed_obs_dim if task is not None else self.obs_dim
         self.in_features = pre_dim + self.action_dim
         self.out_features = self.obs_dim + int(self.learn_reward)
@@ -236,7 +250,15 @@ class DynamicsModel(nn.Module):
                 "DynamicsModel.fit takes holdout=(obs, action, next_obs[, reward]) in env units, "
                 "not holdout_inputs/holdout_targets."
             )
+        max_epochs = fit_kwargs.get("max_epochs")
+        if max_epochs is not None and int(max_epochs) < 0:
+            raise ValueError(f"max_epochs must be >= 0, got {max_epochs}.")
         inputs, targets = self._transitions(obs, action, next_obs, reward)
+        if inputs.shape[0] < 2:
+            raise ValueError(
+                f"DynamicsModel.fit needs at least 2 transitions, got {inputs.shape[0]}; collect "
+                "more data before the first fit."
+            )
         with torch.no_grad():
             for buf_mean, buf_std, data in (
                 (self.input_mean, self.input_std, inputs),
@@ -259,6 +281,16 @@ class DynamicsModel(nn.Module):
             **fit_kwargs,
         )
         self.last_report = report
+        if not (math.isfinite(report.holdout_nll) and math.isfinite(report.train_nll)):
+            scale = max(float(inputs.abs().max()), float(targets.abs().max()))
+            warnings.warn(
+                f"DynamicsModel.fit: holdout NLL {report.holdout_nll}, train NLL "
+                f"{report.train_nll} are not finite; the largest input/target magnitude is "
+                f"{scale:.3g}. Rows far outside the rest of the data (e.g. a 1e30 glitch) or a "
+                "holdout unlike the training rows make the model useless there: drop them.",
+                RuntimeWarning,
+                stacklevel=2,
+            )
         return report
 
     def _transitions(
@@ -292,12 +324,22 @@ class DynamicsModel(nn.Module):
 
     # ------------------------------------------------------------------------------------
     @torch.no_grad()
-    def predict(self, obs: Tensor, action: Tensor) -> DynamicsPrediction:
-        """Next-observation (and reward) mixture moments for `[B, o]`, `[B, a]` inputs."""
+    def predict(
+        self, obs: Tensor, action: Tensor, *, allow_nonfinite: bool = False
+    ) -> DynamicsPrediction:
+        """Next-observation (and reward) mixture moments for `[B, o]`, `[B, a]` inputs.
+
+        Raises:
+            NonFiniteError: a predicted moment is NaN/inf (the message names the cause:
+                non-finite weights, inputs, or an overflow far from the data), unless
+                ``allow_nonfinite=True`` (the caller filters such rows itself).
+        """
         self._check_pair(obs, action)
         if obs.dim() != 2:
             raise ValueError(f"predict expects obs [B, {self.obs_dim}], got {tuple(obs.shape)}.")
         pred = self.ensemble.predict(self._norm_inputs(obs, action))
+        if not allow_nonfinite and not torch.isfinite(pred.mean + pred.total_var).all():
+            self._raise_nonfinite("predict", obs, action)
         std, mu = self.target_std, self.target_mean
         var_scale = std.pow(2)
         mean = pred.mean * std + mu
@@ -367,6 +409,7 @@ class DynamicsModel(nn.Module):
         propagation: str = "tsinf",
         generator: torch.Generator | None = None,
         deterministic: bool = False,
+        allow_nonfinite: bool = False,
     ) -> tuple[Tensor, Tensor | None, Tensor]:
         """Sample next observations for particles.
 
@@ -382,9 +425,16 @@ class DynamicsModel(nn.Module):
             generator (torch.Generator, optional): noise and member draws (default: the model's
                 own seeded generator, on the model's device).
             deterministic (bool): use the member mean instead of sampling aleatoric noise.
+            allow_nonfinite (bool): return NaN/inf rows instead of raising (for a caller that
+                cuts them itself and counts them, e.g. MBPO's branch rollouts).
 
         Returns:
             ``(next_obs [..., o], reward [...] or None, member [...])``.
+
+        Raises:
+            NonFiniteError: a sampled row is NaN/inf and ``allow_nonfinite`` is False; the
+                message names the cause (non-finite weights, inputs, or an overflow). The check
+                is one ``isfinite(...).all()`` over the `[N, out]` output per call.
 
         Note:
             ``"tsinf"``/``"ts1"`` evaluate each row with its own member only: rows are grouped
@@ -418,8 +468,30 @@ class DynamicsModel(nn.Module):
         else:
             noise = torch.randn(mean.shape, generator=g, device=mean.device, dtype=mean.dtype)
             out = mean + torch.exp(0.5 * log_var) * noise
+        if not allow_nonfinite and not torch.isfinite(out).all():
+            self._raise_nonfinite("sample", flat_obs, action)
         next_obs, reward = self._denormalise(flat_obs, out, obs.shape)
         return next_obs, reward, member
+
+    def _raise_nonfinite(self, where: str, obs: Tensor, action: Tensor) -> None:
+        # Only on the failure path: find what made the output non-finite.
+        bad = [n for n, p in self.named_parameters() if not torch.isfinite(p).all()]
+        bad += [n for n, b in self.named_buffers() if b.is_floating_point()
+                and not torch.isfinite(b).all()]
+        if bad:
+            cause = (
+                f"the model has non-finite weights/statistics ({', '.join(bad[:4])}); refit it "
+                "or load a good checkpoint"
+            )
+        elif not (torch.isfinite(obs).all() and torch.isfinite(action).all()):
+            cause = "its inputs (obs/action) hold NaN/inf; the caller passed a non-finite state"
+        else:
+            cause = (
+                "its weights and inputs are finite, so the output overflowed: the inputs lie far "
+                "outside the training data (largest |obs| "
+                f"{float(obs.abs().max()):.3g}, |action| {float(action.abs().max()):.3g})"
+            )
+        raise NonFiniteError(f"DynamicsModel.{where} produced NaN/inf: {cause}.")
 
     @torch.no_grad()
     def elite_mean_step(self, obs: Tensor, action: Tensor) -> tuple[Tensor, Tensor | None, Tensor]:
@@ -458,6 +530,99 @@ class DynamicsModel(nn.Module):
         next_obs = (flat_obs + out[:, : self.obs_dim]).reshape(shape)
         reward = out[:, self.obs_dim].reshape(shape[:-1]) if self.learn_reward else None
         return next_obs, reward
+
+    # ------------------------------------------------------------------------------------
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """Write the weights, normalisation, elites and constructor arguments to ``path``.
+
+        The file holds only tensors and plain containers, written atomically with
+        :func:`torchrl_mbrl.io.save_checkpoint`; :meth:`load` reads it with
+        ``torch.load(..., weights_only=True)``, so it never runs code. The task is stored
+        by its env id: :meth:`load` needs ``task=`` for a model built with one.
+
+        Examples:
+            >>> import tempfile, pathlib
+            >>> model = DynamicsModel(3, 1, num_members=2, num_elites=2, hidden_sizes=(8,), seed=0)
+            >>> path = model.save(pathlib.Path(tempfile.mkdtemp()) / "model.pt")
+            >>> DynamicsModel.load(path).hidden_sizes
+            (8,)
+        """
+        kwargs = dict(self._init_kwargs)
+        ens = dict(kwargs["ensemble_kwargs"])
+        act = ens.get("activation")
+        if isinstance(act, type) and getattr(nn, act.__name__, None) is act:
+            ens["activation"] = f"torch.nn.{act.__name__}"
+        kwargs["ensemble_kwargs"] = ens
+        state = {
+            "init": kwargs,
+            "task_env_id": None if self.task is None else self.task.env_id,
+            "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
+            "optimizer": self.trainer.optimizer.state_dict(),
+            "generators": {
+                "sample": self.generator.get_state(),
+                "sample_device": self.generator.device.type,
+                "trainer": self.trainer.generator.get_state(),
+            },
+        }
+        return save_checkpoint(state, path, kind="dynamics_model")
+
+    @property
+    def hidden_sizes(self) -> tuple[int, ...]:
+        """The hidden widths the model was built with."""
+        return tuple(self._init_kwargs["hidden_sizes"])
+
+    @classmethod
+    def load(
+        cls,
+        path: str | os.PathLike[str],
+        *,
+        task: Task | None = None,
+        device: torch.device | str | None = None,
+    ) -> DynamicsModel:
+        """Rebuild a model written by :meth:`save` (safe: ``weights_only`` loading).
+
+        Args:
+            path (str or Path): the file.
+
+        Keyword Args:
+            task (Task, optional): required when the model was built with a task (its env id
+                is checked against the saved one).
+            device: where to put the model (default CPU).
+
+        Raises:
+            CheckpointError: truncated/corrupt file, a file that would run code, or another
+                algorithm's file (the message names its loader).
+        """
+        state = load_checkpoint(
+            path, kind="dynamics_model", loader="DynamicsModel.load",
+            required=("init", "state_dict"),
+        )
+        kwargs = dict(state["init"])
+        env_id = state.get("task_env_id")
+        if task is None and env_id is not None:
+            raise ValueError(
+                f"{str(path)!r} is a model of task {env_id!r}: pass "
+                f"task=torchrl_mbrl.envs.get_task({env_id!r}) to DynamicsModel.load."
+            )
+        if task is not None and env_id is not None and task.env_id != env_id:
+            raise ValueError(f"the model was saved for task {env_id!r}, got task {task.env_id!r}.")
+        ens = dict(kwargs.get("ensemble_kwargs") or {})
+        act = ens.get("activation")
+        if isinstance(act, str) and act.startswith("torch.nn."):
+            ens["activation"] = getattr(nn, act.rsplit(".", 1)[-1])
+        kwargs["ensemble_kwargs"] = ens
+        dtype = kwargs.pop("sample_dtype", None)
+        kwargs["sample_dtype"] = None if dtype is None else getattr(torch, dtype)
+        model = cls(**kwargs, task=task, device=device)
+        model.load_state_dict(state["state_dict"])
+        if state.get("optimizer") is not None:
+            model.trainer.optimizer.load_state_dict(state["optimizer"])
+        gens = state.get("generators") or {}
+        if "trainer" in gens:
+            model.trainer.generator.set_state(gens["trainer"])
+        if "sample" in gens and gens.get("sample_device") == model.generator.device.type:
+            model.generator.set_state(gens["sample"])
+        return model
 
     def as_tensordict_module(
         self,

@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor
 
+from torchrl_mbrl.checks import NonFiniteError
 from torchrl_mbrl.models.metrics import calibration
 
 if TYPE_CHECKING:
@@ -80,10 +81,11 @@ class FitReport:
 
 
 def check_finite(name: str, x: Tensor) -> None:
-    """Raise a ``ValueError`` naming ``name`` when ``x`` holds NaN or inf."""
+    """Raise :class:`~torchrl_mbrl.checks.NonFiniteError` (a ``ValueError``) naming ``name``
+    when ``x`` holds NaN or inf."""
     if not torch.isfinite(x).all():
         bad = (~torch.isfinite(x)).reshape(x.shape[0], -1).any(-1).nonzero().flatten()
-        raise ValueError(
+        raise NonFiniteError(
             f"{name} contains NaN or inf in {bad.numel()} row(s) (first: {bad[:5].tolist()}); "
             "drop or fix those transitions before fitting."
         )
@@ -297,6 +299,8 @@ class EnsembleTrainer:
         steps = 0
         history: list[dict[str, Any]] = []
         cap = self.max_epochs if max_epochs is None else int(max_epochs)
+        if cap < 0:
+            raise ValueError(f"max_epochs must be >= 0, got {max_epochs}.")
         epoch_iter: Any = range(cap)
         if progress:
             from tqdm.auto import tqdm

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import os
@@ -12,6 +13,8 @@ from pathlib import Path
 from typing import Any
 
 from tqdm.auto import tqdm
+
+from torchrl_mbrl.io import atomic_open, atomic_write, check_writable
 
 __all__ = ["RunLogger", "plot_learning_curve"]
 
@@ -35,7 +38,10 @@ class RunLogger:
 
     A run directory holds ``config.json`` (what the run was asked to do), ``progress.csv``
     and ``progress.json`` (one row per :meth:`log`, rewritten each time so a crashed run
-    keeps what it had) and ``learning_curve.png`` (redrawn by :meth:`plot`).
+    keeps what it had) and ``learning_curve.png`` (redrawn by :meth:`plot`). Every file is
+    written atomically (a temp file renamed over the old one), so a failing write (full disk,
+    a run dir gone read-only) raises and leaves the previous copy intact; :meth:`check` tells
+    a trainer early that the directory stopped accepting files.
 
     Args:
         out_dir (str or Path): the run directory; created if missing.
@@ -66,11 +72,20 @@ class RunLogger:
     ) -> None:
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
+        check_writable(self.out_dir)
         self.rows: list[dict[str, Any]] = []
         self.x_key, self.y_key, self.title = x_key, y_key, title
         self._start = time.perf_counter()
         if config is not None:
-            (self.out_dir / "config.json").write_text(json.dumps(_jsonable(config), indent=2))
+            atomic_write(self.out_dir / "config.json", json.dumps(_jsonable(config), indent=2))
+
+    def check(self) -> None:
+        """Raise ``OSError`` naming the run dir unless a file can be created in it."""
+        check_writable(self.out_dir)
+
+    def write_json(self, name: str, value: Any) -> Path:
+        """Write ``value`` as ``name`` (e.g. ``"summary.json"``) in the run dir, atomically."""
+        return atomic_write(self.out_dir / name, json.dumps(_jsonable(value), indent=2))
 
     @property
     def csv_path(self) -> Path:
@@ -92,12 +107,12 @@ class RunLogger:
         keys: list[str] = []
         for r in self.rows:
             keys += [k for k in r if k not in keys]
-        with self.csv_path.open("w", newline="") as f:
+        with atomic_open(self.csv_path, "w", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=keys)
             writer.writeheader()
             for r in self.rows:
                 writer.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in keys})
-        self.json_path.write_text(json.dumps(self.rows, indent=2))
+        atomic_write(self.json_path, json.dumps(self.rows, indent=2))
 
     def plot(self, **kwargs: Any) -> Path:
         """Redraw ``learning_curve.png`` from the rows logged so far."""
@@ -149,6 +164,9 @@ def plot_learning_curve(
     ax.grid(alpha=0.3)
     ax.legend(loc="best")
     fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    buf = io.BytesIO()
+    try:
+        fig.savefig(buf, format="png")
+    finally:
+        plt.close(fig)
+    return atomic_write(path, buf.getvalue())

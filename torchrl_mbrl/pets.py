@@ -27,9 +27,11 @@ from torchrl.envs import EnvBase, GymWrapper, default_info_dict_reader
 from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
+from torchrl_mbrl.checks import OnNonFinite, check_transition
 from torchrl_mbrl.envs import Task, get_task, make_env
 from torchrl_mbrl.envs.model_env import ModelEnv
 from torchrl_mbrl.experiment import RunLogger
+from torchrl_mbrl.io import atomic_write, load_checkpoint, save_checkpoint
 from torchrl_mbrl.models import DynamicsModel
 from torchrl_mbrl.planners import PETSPlanner
 
@@ -141,7 +143,18 @@ class PETS:
             (e.g. ``max_epochs``, ``patience``, ``batch_size``).
         max_episode_steps (int, optional): cap on episode length (default: the env's limit).
         out_dir (str or Path, optional): run directory for ``progress.csv``/``.json``,
-            ``learning_curve.png``, ``config.json`` (none when ``None``).
+            ``learning_curve.png``, ``config.json`` and the checkpoint ``model.pt`` (none when
+            ``None``). Every file is written atomically; the directory's writability is
+            checked before every episode, so a dead run dir stops the run within one episode.
+        checkpoint_every (int): with ``out_dir``, save the agent to ``out_dir/model.pt``
+            (:meth:`save`) after every that many episodes, random ones included (default 1;
+            0 never).
+        on_nonfinite (str): what to do with a real transition whose observation, action or
+            reward is NaN/inf: ``"raise"`` (default) stops with a
+            :class:`~torchrl_mbrl.checks.NonFiniteError` naming the env id, the env step
+            (counted from 0 over the run) and the field, before anything learns from it;
+            ``"drop"`` drops it (ending the episode when the next observation is the bad
+            field) and counts it in the episode row's ``nonfinite_dropped``.
         progress (bool): show a progress bar over env steps.
         device: where the model and planner live (CPU default).
 
@@ -186,7 +199,15 @@ class PETS:
         out_dir: str | os.PathLike[str] | None = None,
         progress: bool = True,
         device: torch.device | str = "cpu",
+        checkpoint_every: int = 1,
+        on_nonfinite: OnNonFinite = "raise",
     ) -> None:
+        if on_nonfinite not in ("raise", "drop"):
+            raise ValueError(f"on_nonfinite must be 'raise' or 'drop', got {on_nonfinite!r}.")
+        if checkpoint_every < 0:
+            raise ValueError(f"checkpoint_every must be >= 0 (0: never), got {checkpoint_every}.")
+        self.on_nonfinite: OnNonFinite = on_nonfinite
+        self.checkpoint_every = int(checkpoint_every)
         if initial_episodes < 1:
             raise ValueError("initial_episodes must be >= 1 (the model needs data to fit).")
         if retrain_every < 1:
@@ -294,6 +315,7 @@ class PETS:
             retrain_every=self.retrain_every,
             retrain_every_steps=self.retrain_every_steps,
             max_episode_steps=self.max_episode_steps,
+            on_nonfinite=self.on_nonfinite,
             device=str(self.device),
             torch_threads=torch.get_num_threads(),
         )
@@ -357,12 +379,18 @@ class PETS:
     # -- the loop -----------------------------------------------------------------------------
     def run_episode(self, random: bool = False, bar: Any = None) -> dict[str, Any]:
         """Run one real episode (random actions or planned), store its transitions."""
+        if self.logger is not None:
+            self.logger.check()  # a dead run dir stops the run here, not at the final save
         td: TensorDictBase = self.env.reset()
         self.planner.reset()
         ep_return, length, plan_time, rows_before = 0.0, 0, 0.0, self.planner.total_model_rows
         success = None
         action_spec = self.env.action_spec
         fits_mid_episode = []
+        dropped = 0
+        env_id = str(self.env_id)
+        # The reset observation has no transition to drop: it always raises.
+        check_transition(env_id=env_id, step=self.env_steps, obs=td.get("observation"))
         for _ in range(self.max_episode_steps):
             if random:
                 td.set("action", self._random_action().to(action_spec.dtype))
@@ -370,18 +398,31 @@ class PETS:
                 start = time.perf_counter()
                 td = self.planner(td)
                 plan_time += time.perf_counter() - start
+            act = td.get("action").reshape(-1).float()
+            # Checked before the real env acts on it.
+            if not check_transition(env_id=env_id, step=self.env_steps,
+                                    on_nonfinite=self.on_nonfinite, action=act):
+                dropped += 1
+                break
             td = self.env.step(td)
             obs = td.get("observation").reshape(-1).float()
             nxt = td.get(("next", "observation")).reshape(-1).float()
-            act = td.get("action").reshape(-1).float()
-            if not (torch.isfinite(obs).all() and torch.isfinite(nxt).all()):
-                raise ValueError("the env returned a non-finite observation; PETS cannot fit it.")
+            reward = td.get(("next", "reward"))
+            self.env_steps += 1
+            if not check_transition(env_id=env_id, step=self.env_steps - 1,
+                                    on_nonfinite=self.on_nonfinite, next_obs=nxt, reward=reward):
+                dropped += 1
+                if bar is not None:
+                    bar.update(1)
+                if not torch.isfinite(nxt).all() or bool(td.get(("next", "done")).any()):
+                    break  # no state to plan from
+                td = step_mdp(td)
+                continue
             self._obs.append(obs)
             self._act.append(act)
             self._next_obs.append(nxt)
-            ep_return += float(td.get(("next", "reward")).sum())
+            ep_return += float(reward.sum())
             length += 1
-            self.env_steps += 1
             self._steps_since_fit += 1
             if self._has_success and ("next", "is_success") in td.keys(True):
                 success = bool(td.get(("next", "is_success")).any())
@@ -411,6 +452,8 @@ class PETS:
                 length, 1
             )
         row["mid_episode_fits"] = len(fits_mid_episode)
+        if self.on_nonfinite == "drop":
+            row["nonfinite_dropped"] = dropped
         self.episodes_done += 1
         if not random:
             self._planned_episodes += 1
@@ -466,6 +509,12 @@ class PETS:
                 row["cpu_time_s"] = time.process_time() - self._cpu_start
                 self._log(row)
                 new_rows.append(self.rows[-1])
+                if (
+                    self.out_dir is not None
+                    and self.checkpoint_every
+                    and self.episodes_done % self.checkpoint_every == 0
+                ):
+                    self.save(self.checkpoint_path)
                 if bar is not None:
                     bar.set_postfix(ep=row["episode"], ret=f"{row['return']:.1f}")
         finally:
@@ -483,24 +532,35 @@ class PETS:
             self.rows.append(row)
 
     # -- persistence --------------------------------------------------------------------------
+    @property
+    def checkpoint_path(self) -> Path | None:
+        """``out_dir/model.pt``, written every ``checkpoint_every`` episodes (``None`` without
+        a run directory)."""
+        return None if self.out_dir is None else self.out_dir / "model.pt"
+
     def save(self, path: str | os.PathLike[str]) -> Path:
-        """Save the dynamics model, its data, the planner settings and the run config."""
+        """Save the dynamics model, its data, the planner settings, the rows and the config.
+
+        The file holds only tensors and plain containers, written atomically (a failing write
+        leaves the previous file intact) with :func:`torchrl_mbrl.io.save_checkpoint`.
+        """
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         obs, act, next_obs = self.dataset()
-        torch.save(
+        return save_checkpoint(
             {
                 "config": self.config(),
                 "planner_kwargs": self.planner_kwargs,
                 "model_state": self.model.state_dict(),
                 "data": {"obs": obs, "action": act, "next_obs": next_obs},
+                "rows": self.rows,
                 "episodes_done": self.episodes_done,
                 "env_steps": self.env_steps,
                 "fitted": self.fitted,
             },
             path,
+            kind="pets",
         )
-        return path
 
     @classmethod
     def load(
@@ -512,8 +572,17 @@ class PETS:
         """Rebuild an agent from :meth:`save` (``env`` defaults to the saved env id).
 
         The loaded agent plans with the saved model and settings and can keep learning.
+        The file is read with ``torch.load(..., weights_only=True)``: it cannot run code.
+
+        Raises:
+            CheckpointError: a truncated/corrupt file, one that would need unpickling
+                arbitrary objects, another algorithm's file (the message names its loader),
+                or one that lacks what this version needs (naming the version that saved it).
         """
-        state = torch.load(Path(path), map_location="cpu", weights_only=False)
+        state = load_checkpoint(
+            path, kind="pets", loader="PETS.load",
+            required=("config", "planner_kwargs", "model_state", "data"),
+        )
         cfg = state["config"]
         planner_kwargs = dict(state["planner_kwargs"])
         core = {k: planner_kwargs.pop(k) for k in (
@@ -531,6 +600,7 @@ class PETS:
             retrain_every=cfg["retrain_every"],
             retrain_every_steps=cfg["retrain_every_steps"],
             max_episode_steps=cfg["max_episode_steps"],
+            on_nonfinite=cfg.get("on_nonfinite", "raise"),
             **core,
         )
         args.update(kwargs)
@@ -543,6 +613,7 @@ class PETS:
         agent.episodes_done = int(state["episodes_done"])
         agent.env_steps = int(state["env_steps"])
         agent.fitted = bool(state["fitted"])
+        agent.rows = [dict(r) for r in state.get("rows", [])]
         return agent
 
 
@@ -635,6 +706,8 @@ def cli_main(argv: Sequence[str] | None = None) -> int:
         retrain_every_steps=args.retrain_every_steps, max_episode_steps=args.max_episode_steps,
         out_dir=out, progress=not args.no_progress, device=args.device, **kwargs,
     )
+    if args.no_save:
+        agent.checkpoint_every = 0
     rows = agent.learn(episodes)
     if not args.no_save:
         agent.save(out / "model.pt")
@@ -654,4 +727,4 @@ def _print_summary(agent: PETS, rows: list[dict[str, Any]], out: Path) -> None:
           + (", model.pt)" if (out / "model.pt").exists() else ")"))
     summary = {"env_id": agent.env_id, "episodes": len(agent.rows),
                "best_return": max(r["return"] for r in agent.rows)}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    atomic_write(out / "summary.json", json.dumps(summary, indent=2))

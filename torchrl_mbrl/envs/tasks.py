@@ -71,35 +71,76 @@ class Task:
     max_episode_steps: int | None = None
 
     # --- batched functions -------------------------------------------------------------
-    def _check(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor) -> None:
-        if obs.shape[-1] != self.obs_dim or next_obs.shape[-1] != self.obs_dim:
-            raise ValueError(
-                f"{self.env_id}: expected observations with last dim {self.obs_dim}, got "
-                f"obs {tuple(obs.shape)} and next_obs {tuple(next_obs.shape)}. Use the "
-                "observations returned by torchrl_mbrl.envs.make_env (goal dicts flattened)."
-            )
-        if action.shape[-1] != self.action_dim:
-            raise ValueError(
-                f"{self.env_id}: expected actions with last dim {self.action_dim}, got "
-                f"{tuple(action.shape)}."
-            )
+    def _prepare(
+        self, obs: Any, action: Any, next_obs: Any
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Size]:
+        # Tensors (numpy arrays and lists converted; integer inputs as float32) broadcast to
+        # one leading batch shape, or a ValueError naming what to change.
+        def as_tensor(x: Any) -> torch.Tensor:
+            t = torch.as_tensor(x)
+            return t if t.is_floating_point() else t.to(torch.float32)
 
-    def reward(
-        self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor
-    ) -> torch.Tensor:
-        """Reward of the transitions, shape ``[...]`` (the leading dims of the inputs)."""
-        self._check(obs, action, next_obs)
-        return self.reward_fn(obs, action, next_obs)
-
-    def termination(
-        self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor
-    ) -> torch.Tensor:
-        """The env's ``terminated`` flag for the transitions, bool ``[...]``."""
-        self._check(obs, action, next_obs)
-        if self.termination_fn is None:
+        obs, action, next_obs = as_tensor(obs), as_tensor(action), as_tensor(next_obs)
+        for name, t, dim in (("obs", obs, self.obs_dim), ("action", action, self.action_dim),
+                             ("next_obs", next_obs, self.obs_dim)):
+            if t.dim() == 0 or t.shape[-1] != dim:
+                raise ValueError(
+                    f"{self.env_id}: {name} needs a last dim of {dim}, got shape "
+                    f"{tuple(t.shape)}"
+                    + (f" (a 0-d value: pass it as shape [..., {dim}])" if t.dim() == 0 else "")
+                    + ". Use the observations returned by torchrl_mbrl.envs.make_env (goal "
+                    "dicts flattened) and actions of the env's action shape."
+                )
+        try:
             batch = torch.broadcast_shapes(obs.shape[:-1], action.shape[:-1], next_obs.shape[:-1])
-            return torch.zeros(batch, dtype=torch.bool, device=next_obs.device)
-        return self.termination_fn(obs, action, next_obs).to(torch.bool)
+        except RuntimeError:
+            raise ValueError(
+                f"{self.env_id}: obs {tuple(obs.shape)}, action {tuple(action.shape)} and "
+                f"next_obs {tuple(next_obs.shape)} have leading dims that do not broadcast; "
+                "give them the same batch shape (expand the action to the particles first)."
+            ) from None
+        dtype = torch.promote_types(obs.dtype, next_obs.dtype)
+        obs = obs.to(dtype).expand(*batch, self.obs_dim)
+        next_obs = next_obs.to(dtype).expand(*batch, self.obs_dim)
+        action = action.to(device=obs.device).expand(*batch, self.action_dim)
+        return obs, action, next_obs, batch
+
+    def reward(self, obs: Any, action: Any, next_obs: Any) -> torch.Tensor:
+        """Reward of the transitions, shape ``[...]``: the broadcast leading dims of the inputs.
+
+        Inputs may be tensors, numpy arrays or nested lists; leading dims broadcast (one
+        action for many particles, say), a 0-d or wrong-sized last dim is refused.
+        """
+        obs, action, next_obs, batch = self._prepare(obs, action, next_obs)
+        out = self.reward_fn(obs, action, next_obs)
+        if not isinstance(out, torch.Tensor) or out.shape != batch:
+            shape = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
+            raise ValueError(
+                f"{self.env_id}: reward_fn returned {shape} for inputs with batch shape "
+                f"{tuple(batch)}; it must return one reward per transition (shape [...], "
+                "e.g. reduce the last dim with .sum(-1) or drop a trailing [..., 1])."
+            )
+        return out
+
+    def termination(self, obs: Any, action: Any, next_obs: Any) -> torch.Tensor:
+        """The env's ``terminated`` flag for the transitions, bool ``[...]``.
+
+        A next state with a NaN/inf entry is always terminal (a model rollout that diverged
+        must not continue), whatever ``termination_fn`` says; real transitions are finite,
+        so this never changes a real flag.
+        """
+        obs, action, next_obs, batch = self._prepare(obs, action, next_obs)
+        diverged = ~torch.isfinite(next_obs).all(dim=-1)
+        if self.termination_fn is None:
+            return diverged
+        out = self.termination_fn(obs, action, next_obs)
+        if not isinstance(out, torch.Tensor) or out.shape != batch:
+            shape = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
+            raise ValueError(
+                f"{self.env_id}: termination_fn returned {shape} for inputs with batch shape "
+                f"{tuple(batch)}; it must return one flag per transition (shape [...])."
+            )
+        return out.to(torch.bool) | diverged
 
     # --- model-input preprocessing -----------------------------------------------------
     @property

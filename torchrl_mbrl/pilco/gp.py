@@ -21,6 +21,7 @@ import gpytorch
 import torch
 from torch import Tensor, nn
 
+from torchrl_mbrl.checks import NonFiniteError
 from torchrl_mbrl.pilco.moments import se_kernel, se_moment_match
 
 __all__ = ["GPDynamics", "GPFitReport", "GPNumericalError"]
@@ -523,6 +524,8 @@ class GPDynamics(nn.Module):
         var = (self.signal_var[:, None] - ((k @ self.iK) * k).sum(-1)).clamp_min(0.0)
         if include_noise:
             var = var + self.noise_var[:, None]
+        if not torch.isfinite(mean + var).all():
+            self._raise_nonfinite("predict", X)
         return mean.T, var.T
 
     def moment_match(
@@ -553,7 +556,25 @@ class GPDynamics(nn.Module):
         )
         if include_noise:
             S = S + torch.diag(self.noise_var)
+        with torch.no_grad():
+            finite = torch.isfinite(M.sum() + S.sum() + C.sum())
+        if not finite:
+            self._raise_nonfinite("moment_match", mean, cov)
         return M, S, C
+
+    def _raise_nonfinite(self, where: str, *inputs: Tensor) -> None:
+        # Only on the failure path: name what made the output non-finite.
+        names = ("lengthscales", "signal_var", "noise_var", "inputs", "beta", "iK")
+        bad = [n for n in names if not torch.isfinite(getattr(self, n)).all()]
+        if bad:
+            cause = (f"the GP's {', '.join(bad)} hold NaN/inf; refit it or load a good "
+                     "checkpoint")
+        elif not all(torch.isfinite(t).all() for t in inputs):
+            cause = "its inputs hold NaN/inf (a diverged state distribution or controller)"
+        else:
+            cause = ("its parameters and inputs are finite, so the computation overflowed (an "
+                     "input covariance far from positive definite, or inputs far from the data)")
+        raise NonFiniteError(f"GPDynamics.{where} produced NaN/inf: {cause}.")
 
     # ------------------------------------------------------------------ save / load
     def get_state(self) -> dict[str, Tensor | None]:

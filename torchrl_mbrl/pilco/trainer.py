@@ -32,7 +32,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from torchrl_mbrl.checks import NonFiniteError, OnNonFinite, check_transition
 from torchrl_mbrl.experiment import RunLogger
+from torchrl_mbrl.io import load_checkpoint, save_checkpoint
 from torchrl_mbrl.pilco.controllers import LinearController, RBFController
 from torchrl_mbrl.pilco.gp import GPDynamics
 from torchrl_mbrl.pilco.propagation import augment_angles, augmented_input_indices, propagate
@@ -45,6 +47,19 @@ F64 = torch.float64
 
 def _wrap_angle(x: np.ndarray) -> np.ndarray:
     return np.arctan2(np.sin(x), np.cos(x))
+
+
+def _plain(value: Any) -> Any:
+    # numpy scalars -> Python numbers, arrays -> tensors: what weights_only loading accepts.
+    if isinstance(value, np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(value))
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(_plain(v) for v in value)
+    return value
 
 
 class PILCO:
@@ -77,8 +92,16 @@ class PILCO:
         gp_kwargs (dict, optional): more keyword arguments of :class:`GPDynamics`.
         device (str or torch.device): where the GP, controller and cost live (default CPU).
         out_dir (str or Path, optional): run directory (``config.json``, ``progress.csv`` /
-            ``.json``, ``learning_curve.png``, ``pilco.pt``); nothing is written without it.
+            ``.json``, ``learning_curve.png``, ``pilco.pt`` saved after every trial); nothing
+            is written without it. Every file is written atomically, and the directory's
+            writability is checked before every trial.
         progress (bool): show a progress bar (default True).
+        on_nonfinite (str): what to do with a real step whose *raw* observation (before any
+            angle conversion), action or reward is NaN/inf: ``"raise"`` (default) stops with a
+            :class:`~torchrl_mbrl.checks.NonFiniteError` naming the env id, the env step
+            (counted from 0 over the run) and the field; ``"drop"`` ends the rollout at the
+            last good state (the bad step is not stored) and counts it in the row's
+            ``nonfinite_dropped``. A non-finite reset observation always raises.
 
     Examples:
         >>> agent = PILCO("mbrl/CartPoleSwingUp-v0", seed=0, num_basis=10, opt_iters=2,
@@ -110,7 +133,11 @@ class PILCO:
         device: str | torch.device = "cpu",
         out_dir: str | os.PathLike[str] | None = None,
         progress: bool = True,
+        on_nonfinite: OnNonFinite = "raise",
     ) -> None:
+        if on_nonfinite not in ("raise", "drop"):
+            raise ValueError(f"on_nonfinite must be 'raise' or 'drop', got {on_nonfinite!r}.")
+        self.on_nonfinite: OnNonFinite = on_nonfinite
         if isinstance(env, str):
             env_id = env
             self.setup = setup if setup is not None else get_setup(env_id)
@@ -156,7 +183,7 @@ class PILCO:
             "num_random_rollouts": num_random_rollouts, "optimizer": optimizer,
             "opt_iters": opt_iters, "opt_restarts": opt_restarts, "lr": lr,
             "max_inducing": max_inducing, "gp_kwargs": gp_kwargs or {}, "device": str(device),
-            "setup_notes": self.setup.notes,
+            "on_nonfinite": on_nonfinite, "setup_notes": self.setup.notes,
         }
         self.controller = self._make_controller(controller, num_basis, squash)
         self.gp = GPDynamics(
@@ -225,13 +252,26 @@ class PILCO:
         """
         space = self.env.action_space
         obs, info = self.env.reset()
+        # The raw observation is checked: the state conversion (arctan2 of cos/sin) would
+        # turn an inf into a finite, wrong angle.
+        check_transition(env_id=self.env_id, step=self.env_steps, obs=obs)
         states, actions, rewards, infos = [self.setup.state(obs)], [], [], [info]
+        dropped = 0
         for _ in range(self.setup.episode_steps):
+            step = self.env_steps + len(actions) + dropped
             if random:
                 action = self._rng.uniform(space.low, space.high).astype(space.dtype)
             else:
                 action = self.act(obs)
+            if not check_transition(env_id=self.env_id, step=step,
+                                    on_nonfinite=self.on_nonfinite, action=action):
+                dropped += 1
+                break
             obs, reward, terminated, _, info = self.env.step(action)
+            if not check_transition(env_id=self.env_id, step=step,
+                                    on_nonfinite=self.on_nonfinite, next_obs=obs, reward=reward):
+                dropped += 1
+                break  # the rollout ends at the last good state
             states.append(self.setup.state(obs))
             actions.append(np.asarray(action, dtype=np.float64))
             rewards.append(float(reward))
@@ -239,8 +279,6 @@ class PILCO:
             if terminated:
                 break
         states_a = np.stack(states)
-        if not np.isfinite(states_a).all():
-            raise ValueError("the env returned NaN/inf observations; PILCO cannot fit them.")
         if self.setup.success_fn is not None:
             success: bool | None = bool(self.setup.success_fn(states_a, infos))
         elif "is_success" in infos[-1]:
@@ -249,10 +287,12 @@ class PILCO:
             success = None
         z = self._full_augmented(states_a[1 : self.horizon + 1])
         cost = float(self.cost(torch.as_tensor(z, dtype=F64, device=self.device)).sum())
-        self.env_steps += len(actions)
+        self.env_steps += len(actions) + dropped
+        acts = np.stack(actions) if actions else np.zeros((0, self.action_dim))
         return {
-            "states": states_a, "actions": np.stack(actions), "rewards": np.asarray(rewards),
+            "states": states_a, "actions": acts, "rewards": np.asarray(rewards),
             "return": float(np.sum(rewards)), "success": success, "cost": cost,
+            "nonfinite_dropped": dropped,
         }
 
     def _full_augmented(self, states: np.ndarray) -> np.ndarray:
@@ -340,13 +380,13 @@ class PILCO:
 
         try:
             self._run_optimizer(params, track)
-        except (FloatingPointError, RuntimeError):  # LinAlgError is a RuntimeError
+        except (FloatingPointError, RuntimeError, NonFiniteError):  # LinAlgError: RuntimeError
             pass
         self.controller.load_state_dict(best[1])
         try:
             with torch.no_grad():
                 value = float(self.expected_cost())
-        except RuntimeError:
+        except (RuntimeError, NonFiniteError):
             value = math.inf
         return min(value, best[0]) if math.isfinite(value) else value
 
@@ -379,7 +419,7 @@ class PILCO:
         try:
             with torch.no_grad():
                 best = float(self.expected_cost())
-        except RuntimeError:  # the previous policy's propagation fails under the new GP
+        except (RuntimeError, NonFiniteError):  # the previous policy fails under the new GP
             best = math.inf
         initial = best
         gen = torch.Generator().manual_seed(
@@ -440,18 +480,27 @@ class PILCO:
             ``opt_seconds`` and ``wall_time_s``.
         """
         if not self.inputs:
+            dropped = 0
             for _ in range(self.num_random_rollouts):
                 ep = self.rollout(random=True)
+                dropped += ep["nonfinite_dropped"]
                 self.add_rollout(ep)
-            self._log({
+            row0 = {
                 "trial": 0, "env_steps": self.env_steps, "return": ep["return"],
                 "success": ep["success"], "realised_cost": ep["cost"], "policy": "random",
-            })
+            }
+            if self.on_nonfinite == "drop":
+                row0["nonfinite_dropped"] = dropped
+            self._log(row0)
+            if self.logger is not None:
+                self.save(self.logger.out_dir / "pilco.pt")
         bar = (self.logger.progress if self.logger is not None else _tqdm)(
             range(num_trials), total=num_trials, desc=f"PILCO {self.env_id}",
             disable=not self.progress,
         )
         for _ in bar:
+            if self.logger is not None:
+                self.logger.check()  # a dead run dir stops the run here, not at the end
             self.trial += 1
             fit = self.fit_dynamics()
             opt = self.optimise_policy()
@@ -476,6 +525,8 @@ class PILCO:
                     torch.diagonal(covs[-1]).sqrt().mean()),
                 "action_std": action_std, **fit, **opt, **test, "policy": "pilco",
             }
+            if self.on_nonfinite == "drop":
+                row["nonfinite_dropped"] = ep["nonfinite_dropped"]
             self._log(row)
             if hasattr(bar, "set_postfix"):
                 bar.set_postfix(ret=f"{ep['return']:.2f}", J=f"{predicted:.2f}",
@@ -488,19 +539,23 @@ class PILCO:
 
     # ------------------------------------------------------------------ save / load
     def save(self, path: str | os.PathLike[str]) -> Path:
-        """Save the GP's data and hyperparameters, the controller and the rows to ``path``."""
+        """Save the GP's data and hyperparameters, the controller and the rows to ``path``.
+
+        Arrays are stored as tensors and the rest as plain containers, written atomically
+        with :func:`torchrl_mbrl.io.save_checkpoint`, so :meth:`load` reads the file with
+        ``torch.load(..., weights_only=True)`` and a failing write keeps the previous file.
+        """
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         state = {
-            "config": self.config,
+            "config": _plain(self.config),
             "controller_class": type(self.controller).__name__,
             "controller": self.controller.state_dict(),
             "gp": self.gp.get_state() if self.gp.is_fitted else None,
-            "inputs": self.inputs, "targets": self.targets,
-            "rows": self.rows, "trial": self.trial, "env_steps": self.env_steps,
+            "inputs": _plain(self.inputs), "targets": _plain(self.targets),
+            "rows": _plain(self.rows), "trial": self.trial, "env_steps": self.env_steps,
         }
-        torch.save(state, path)
-        return path
+        return save_checkpoint(state, path, kind="pilco")
 
     @classmethod
     def load(
@@ -509,8 +564,18 @@ class PILCO:
         """Rebuild a trainer from :meth:`save` (``env`` defaults to the saved env id).
 
         ``kwargs`` override the saved constructor arguments (e.g. ``out_dir``, ``device``).
+        The file is read with ``torch.load(..., weights_only=True)``: it cannot run code.
+
+        Raises:
+            CheckpointError: a truncated/corrupt file, one that would need unpickling
+                arbitrary objects (files from before 0.1.0 held numpy arrays: re-create them),
+                another algorithm's file (the message names its loader), or one that lacks
+                what this version needs.
         """
-        state = torch.load(path, map_location="cpu", weights_only=False)
+        state = load_checkpoint(
+            path, kind="pilco", loader="PILCO.load",
+            required=("config", "controller", "gp", "inputs", "targets"),
+        )
         cfg = dict(state["config"])
         env = cfg["env_id"] if env is None else env
         ctrl = cfg["controller"] if cfg["controller"] in ("rbf", "linear") else "rbf"
@@ -520,7 +585,7 @@ class PILCO:
             "num_random_rollouts": cfg["num_random_rollouts"], "optimizer": cfg["optimizer"],
             "opt_iters": cfg["opt_iters"], "opt_restarts": cfg["opt_restarts"], "lr": cfg["lr"],
             "max_inducing": cfg["max_inducing"], "gp_kwargs": cfg["gp_kwargs"],
-            "device": cfg["device"],
+            "device": cfg["device"], "on_nonfinite": cfg.get("on_nonfinite", "raise"),
         }
         args.update(kwargs)
         agent = cls(env, **args)
@@ -528,8 +593,9 @@ class PILCO:
         if state["gp"] is not None:
             agent.gp.load_state({k: (None if v is None else v.to(agent.device))
                                  for k, v in state["gp"].items()})
-        agent.inputs, agent.targets = list(state["inputs"]), list(state["targets"])
-        agent.rows, agent.trial = list(state["rows"]), int(state["trial"])
+        agent.inputs = [np.asarray(t.numpy()) for t in state["inputs"]]
+        agent.targets = [np.asarray(t.numpy()) for t in state["targets"]]
+        agent.rows, agent.trial = [dict(r) for r in state["rows"]], int(state["trial"])
         agent.env_steps = int(state["env_steps"])
         return agent
 

@@ -7,6 +7,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from torchrl_mbrl.checks import NonFiniteError
 from torchrl_mbrl.envs import Task, get_task, make_env
 from torchrl_mbrl.models import DynamicsModel
 from torchrl_mbrl.models.metrics import calibration, evaluate_dynamics, open_loop_error
@@ -337,3 +338,73 @@ def test_calibration_flags_overconfidence() -> None:
     over = calibration(torch.zeros(5000, 2), torch.full((5000, 2), 0.25), y)
     assert abs(good["coverage_50"] - 0.5) < 0.03 and good["calibration_error"] < 0.02
     assert over["coverage_90"] < 0.7 and over["calibration_error"] > 0.15
+
+
+class TestDynamicsModelReliability:
+    """Issue 16: safe files, non-finite outputs refused, degenerate fits refused or flagged."""
+
+    def test_save_load_file_round_trip(self, tmp_path) -> None:
+        task = get_task("InvertedPendulum-v5")
+        model = DynamicsModel(4, 1, task=task, num_members=3, num_elites=2, hidden_sizes=(16,),
+                              seed=4, learn_reward=True,
+                              trainer_kwargs={"max_epochs": 3, "min_steps": 0})
+        obs, act = torch.randn(60, 4), torch.randn(60, 1)
+        model.fit(obs, act, obs + 0.1, obs[:, 0])
+        path = model.save(tmp_path / "dyn.pt")
+        torch.load(path, weights_only=True)  # plain tensors and containers only
+        with pytest.raises(ValueError, match=r"task=torchrl_mbrl\.envs\.get_task"):
+            DynamicsModel.load(path)
+        loaded = DynamicsModel.load(path, task=task)
+        assert torch.equal(loaded.elite_indices, model.elite_indices)
+        p, q = model.predict(obs, act), loaded.predict(obs, act)
+        assert torch.equal(p.next_obs_mean, q.next_obs_mean)
+        assert torch.equal(p.reward_mean, q.reward_mean)
+        # the sampling and trainer generators continue where the saved model's were
+        assert torch.equal(model.sample(obs, act)[0], loaded.sample(obs, act)[0])
+        r1 = model.fit(obs, act, obs + 0.1, obs[:, 0])
+        r2 = loaded.fit(obs, act, obs + 0.1, obs[:, 0])
+        assert r1.holdout_nll == r2.holdout_nll
+
+    def test_nonfinite_weights_refused_naming_the_cause(self) -> None:
+        model = _toy_model()
+        obs, act = torch.randn(8, 3), torch.rand(8, 1)
+        with torch.no_grad():
+            model.ensemble.layers[0].weight.fill_(float("nan"))
+        for propagation in ("tsinf", "ts1", "expectation"):
+            with pytest.raises(NonFiniteError, match="non-finite weights"):
+                model.sample(obs, act, propagation=propagation)
+        with pytest.raises(NonFiniteError, match=r"predict .*non-finite weights"):
+            model.predict(obs, act)
+        # a caller that cuts non-finite rows itself (MBPO branches) opts out explicitly
+        out, _, _ = model.sample(obs, act, allow_nonfinite=True)
+        assert not torch.isfinite(out).all()
+
+    def test_nonfinite_input_named(self) -> None:
+        model = _toy_model()
+        obs = torch.randn(8, 3)
+        obs[2, 1] = float("inf")
+        with pytest.raises(NonFiniteError, match="inputs"):
+            model.sample(obs, torch.rand(8, 1))
+
+    def test_degenerate_fits(self) -> None:
+        model = DynamicsModel(3, 1, num_members=2, num_elites=2, hidden_sizes=(8,), seed=0,
+                              trainer_kwargs={"max_epochs": 2, "min_steps": 0})
+        obs, act = torch.randn(30, 3), torch.randn(30, 1)
+        with pytest.raises(ValueError, match="at least 2 transitions, got 0"):
+            model.fit(obs[:0], act[:0], obs[:0])
+        with pytest.raises(ValueError, match="max_epochs must be >= 0"):
+            model.fit(obs, act, obs, max_epochs=-1)
+        with pytest.raises(ValueError, match="max_epochs must be >= 0"):
+            model.trainer.fit(torch.cat([obs, act], -1), obs, max_epochs=-1)
+        with pytest.raises(NonFiniteError, match="obs contains NaN"):
+            model.fit(torch.full((30, 3), float("nan")), act, obs)
+
+    def test_inf_holdout_nll_warns(self) -> None:
+        model = DynamicsModel(3, 1, num_members=2, num_elites=2, hidden_sizes=(8,), seed=0,
+                              trainer_kwargs={"max_epochs": 2, "min_steps": 0})
+        obs, act = torch.randn(40, 3), torch.randn(40, 1)
+        far = obs[:5].clone()
+        far[0, 0] = 1e30  # a glitch in the holdout rows
+        with pytest.warns(RuntimeWarning, match="not finite.*1e\\+30"):
+            report = model.fit(obs, act, obs + 0.1, holdout=(far, act[:5], far + 0.1))
+        assert not np.isfinite(report.holdout_nll)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from torchrl_mbrl.checks import NonFiniteError
 from torchrl_mbrl.pilco.gp import GPDynamics, GPNumericalError
 from torchrl_mbrl.pilco.moments import se_kernel, se_moment_match
 
@@ -241,3 +242,28 @@ class TestMomentMatching:
             torch.testing.assert_close(a, b)
         with pytest.raises(ValueError, match="iK"):
             se_moment_match(X, beta, ls, sf2, mean, cov, iK[:2])
+
+
+class TestNonFiniteOutputs:
+    """Issue 16 item 4: a GP with NaN parameters must not hand NaN moments to PILCO silently."""
+
+    def _gp(self) -> GPDynamics:
+        g = torch.Generator().manual_seed(0)
+        X = torch.randn(30, 2, generator=g, dtype=torch.float64)
+        return GPDynamics(seed=0, fit_iters=5).fit(X, torch.sin(X))
+
+    def test_nonfinite_parameters_refused(self) -> None:
+        gp = self._gp()
+        gp.beta = gp.beta.clone()
+        gp.beta[0, 3] = float("nan")
+        with pytest.raises(NonFiniteError, match=r"GPDynamics.predict .*beta"):
+            gp.predict(torch.zeros(4, 2, dtype=torch.float64))
+        with pytest.raises(NonFiniteError, match=r"GPDynamics.moment_match .*beta"):
+            gp.moment_match(torch.zeros(2), 0.1 * torch.eye(2))
+
+    def test_nonfinite_input_named(self) -> None:
+        gp = self._gp()
+        with pytest.raises(NonFiniteError, match="inputs hold NaN"):
+            gp.moment_match(torch.tensor([float("nan"), 0.0]), 0.1 * torch.eye(2))
+        M, S, C = gp.moment_match(torch.zeros(2), 0.1 * torch.eye(2))  # finite: passes
+        assert torch.isfinite(M).all() and torch.isfinite(S).all() and torch.isfinite(C).all()

@@ -33,7 +33,7 @@ PETS_TINY: dict[str, Any] = dict(
     trainer_kwargs={"max_epochs": 2, "min_steps": 0},
 )
 PILCO_TINY: dict[str, Any] = dict(
-    num_basis=3, opt_iters=1, progress=False, gp_kwargs={"fit_iters": 5}
+    num_basis=3, opt_iters=1, horizon=10, progress=False, gp_kwargs={"fit_iters": 5}
 )
 # First fit: PETS after its 6-step random episode, PILCO after its 40-step random rollout.
 FIRST_FIT = {"pets": 6, "pilco": 40}

@@ -162,6 +162,7 @@ def load_checkpoint(
     if not path.is_file():
         raise FileNotFoundError(f"no such file: {str(path)!r}")
     size = path.stat().st_size
+    _verify_zip(path, size)
     try:
         state = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as err:
@@ -204,6 +205,23 @@ def checkpoint_version(state: dict[str, Any]) -> str | None:
     """The package version recorded in a state returned by :func:`load_checkpoint`."""
     meta = state.get(_FORMAT_KEY)
     return meta.get("version") if isinstance(meta, dict) else None
+
+
+def _verify_zip(path: Path, size: int) -> None:
+    # torch.load does not check the CRCs of tensor entries: a flipped byte would load as a
+    # silently wrong weight. Reading the archive once with zipfile checks every entry.
+    try:
+        with zipfile.ZipFile(path) as zf:
+            bad = zf.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError):
+        return  # not a zip (legacy or crafted pickle, cut short): torch.load reports it
+    except Exception as err:  # a damaged entry header fails inside zipfile itself
+        bad = f"? ({err})"
+    if bad is not None:
+        raise CheckpointError(
+            f"{str(path)!r} is truncated or corrupt: zip entry {bad!r} is damaged (its CRC does "
+            f"not match; {size} bytes on disk). Restore the file from a good copy."
+        )
 
 
 def _diagnose(path: Path, size: int) -> str:

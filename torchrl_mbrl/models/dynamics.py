@@ -282,10 +282,11 @@ class DynamicsModel(nn.Module):
         )
         self.last_report = report
         if not (math.isfinite(report.holdout_nll) and math.isfinite(report.train_nll)):
-            scale = max(float(inputs.abs().max()), float(targets.abs().max()))
+            seen = [inputs, targets] + ([hold_in, hold_tg] if holdout is not None else [])
+            scale = max(float(t.abs().max()) for t in seen)
             warnings.warn(
-                f"DynamicsModel.fit: holdout NLL {report.holdout_nll}, train NLL "
-                f"{report.train_nll} are not finite; the largest input/target magnitude is "
+                f"DynamicsModel.fit: holdout NLL {report.holdout_nll} / train NLL "
+                f"{report.train_nll}: not finite; the largest input/target magnitude is "
                 f"{scale:.3g}. Rows far outside the rest of the data (e.g. a 1e30 glitch) or a "
                 "holdout unlike the training rows make the model useless there: drop them.",
                 RuntimeWarning,

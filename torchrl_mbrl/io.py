@@ -168,7 +168,7 @@ def load_checkpoint(
     except pickle.UnpicklingError as err:
         raise CheckpointError(
             f"{str(path)!r} holds objects that safe loading refuses (it may run code): it was "
-            f"not written by this project's save(), or was tampered with ({err})"
+            f"not written by this project's save(), or was tampered with ({_reason(err)})"
         ) from err
     except (RuntimeError, OSError, EOFError, zipfile.BadZipFile) as err:
         raise CheckpointError(
@@ -205,6 +205,15 @@ def checkpoint_version(state: dict[str, Any]) -> str | None:
     """The package version recorded in a state returned by :func:`load_checkpoint`."""
     meta = state.get(_FORMAT_KEY)
     return meta.get("version") if isinstance(meta, dict) else None
+
+
+def _reason(err: Exception) -> str:
+    # torch's weights_only message is a page long; its "WeightsUnpickler error" line says why.
+    lines = [ln.strip() for ln in str(err).splitlines() if ln.strip()]
+    for ln in lines:
+        if "WeightsUnpickler error" in ln:
+            return ln
+    return lines[0] if lines else type(err).__name__
 
 
 def _verify_zip(path: Path, size: int) -> None:

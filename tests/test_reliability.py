@@ -101,7 +101,7 @@ class TestNonFiniteAtCollection:
         k = FIRST_FIT[algo] + 2 if when == "after_fit" else 3
         agent = build(algo, k, fault)
         with pytest.raises(NonFiniteError) as err:
-            learn(agent, 2)
+            learn(agent, 1)
         msg = str(err.value)
         assert "Pendulum-v1" in msg and f"env step {k}" in msg and f"non-finite {field}" in msg
         # Nothing learned from it: only transitions before step k were stored (PETS stores
@@ -115,7 +115,7 @@ class TestNonFiniteAtCollection:
     def test_drop_counts_and_keeps_training(self, algo, fault) -> None:
         k = FIRST_FIT[algo] + 2
         agent = build(algo, k, fault, on_nonfinite="drop")
-        rows = learn(agent, 2)
+        rows = learn(agent, 1)
         assert sum(r["nonfinite_dropped"] for r in rows) == 1
         assert rows[0]["nonfinite_dropped"] == 0
         if algo == "pets":

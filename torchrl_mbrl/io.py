@@ -168,7 +168,8 @@ def load_checkpoint(
     except pickle.UnpicklingError as err:
         raise CheckpointError(
             f"{str(path)!r} holds objects that safe loading refuses (it may run code): it was "
-            f"not written by this project's save(), or was tampered with ({_reason(err)})"
+            "not written by this project's save() (or by an older save() that stored numpy "
+            f"arrays: re-create it), or was tampered with ({_reason(err)})"
         ) from err
     except (RuntimeError, OSError, EOFError, zipfile.BadZipFile) as err:
         raise CheckpointError(

@@ -247,8 +247,9 @@ class PILCO:
 
         Returns:
             dict with ``states`` ``[T + 1, D]``, ``actions`` ``[T, A]``, ``rewards`` ``[T]``,
-            ``return``, ``success`` (bool or None) and ``cost`` (summed cost of
-            ``states[1:]``, PILCO's realised counterpart of the predicted ``J``).
+            ``return``, ``success`` (bool or None), ``cost`` (summed cost of
+            ``states[1:]``, PILCO's realised counterpart of the predicted ``J``) and
+            ``nonfinite_dropped`` (0 or 1: the step that ended the rollout early).
         """
         space = self.env.action_space
         obs, info = self.env.reset()
@@ -256,9 +257,9 @@ class PILCO:
         # turn an inf into a finite, wrong angle.
         check_transition(env_id=self.env_id, step=self.env_steps, obs=obs)
         states, actions, rewards, infos = [self.setup.state(obs)], [], [], [info]
-        dropped = 0
+        dropped, taken = 0, 0  # taken: env.step calls, the run's step counter moves by them
         for _ in range(self.setup.episode_steps):
-            step = self.env_steps + len(actions) + dropped
+            step = self.env_steps + taken
             if random:
                 action = self._rng.uniform(space.low, space.high).astype(space.dtype)
             else:
@@ -268,6 +269,7 @@ class PILCO:
                 dropped += 1
                 break
             obs, reward, terminated, _, info = self.env.step(action)
+            taken += 1
             if not check_transition(env_id=self.env_id, step=step,
                                     on_nonfinite=self.on_nonfinite, next_obs=obs, reward=reward):
                 dropped += 1
@@ -287,7 +289,7 @@ class PILCO:
             success = None
         z = self._full_augmented(states_a[1 : self.horizon + 1])
         cost = float(self.cost(torch.as_tensor(z, dtype=F64, device=self.device)).sum())
-        self.env_steps += len(actions) + dropped
+        self.env_steps += taken
         acts = np.stack(actions) if actions else np.zeros((0, self.action_dim))
         return {
             "states": states_a, "actions": acts, "rewards": np.asarray(rewards),

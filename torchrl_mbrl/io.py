@@ -17,7 +17,7 @@ import os
 import pickle
 import tempfile
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import IO, Any
 
@@ -29,6 +29,7 @@ __all__ = [
     "atomic_write",
     "check_writable",
     "checkpoint_kind",
+    "checkpoint_version",
     "load_checkpoint",
     "save_checkpoint",
 ]
@@ -136,6 +137,7 @@ def load_checkpoint(
     kind: str,
     loader: str | None = None,
     map_location: str | torch.device = "cpu",
+    required: Sequence[str] = (),
 ) -> dict[str, Any]:
     """Load a file written by :func:`save_checkpoint`, never unpickling arbitrary objects.
 
@@ -147,6 +149,11 @@ def load_checkpoint(
             right loader.
         loader (str, optional): how to name this loader in messages (e.g. ``"PETS.load"``).
         map_location: passed to ``torch.load``.
+        required (sequence of str): top-level entries the caller needs; a file without one
+            raises :class:`CheckpointError` naming the version that saved it.
+
+    A file without the header but with a ``config["algo"]`` entry (written by ``save()``
+    before the header existed, and loadable safely) is read as that algorithm's file.
 
     Raises:
         FileNotFoundError: no such file.
@@ -156,22 +163,29 @@ def load_checkpoint(
     if not path.is_file():
         raise FileNotFoundError(f"no such file: {str(path)!r}")
     size = path.stat().st_size
+    _verify_zip(path, size)
     try:
         state = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as err:
         raise CheckpointError(
             f"{str(path)!r} holds objects that safe loading refuses (it may run code): it was "
-            f"not written by this project's save(), or was tampered with ({err})"
+            "not written by this project's save() (or by an older save() that stored numpy "
+            f"arrays: re-create it), or was tampered with ({_reason(err)})"
         ) from err
     except (RuntimeError, OSError, EOFError, zipfile.BadZipFile) as err:
         raise CheckpointError(
-            f"{str(path)!r} is truncated or corrupt ({size} bytes; torch.load: {err})"
+            f"{str(path)!r} is truncated or corrupt: {_diagnose(path, size)} "
+            f"(torch.load: {str(err).splitlines()[0] if str(err) else type(err).__name__})"
         ) from err
     meta = state.get(_FORMAT_KEY) if isinstance(state, dict) else None
     if not isinstance(meta, dict):
-        raise CheckpointError(
-            f"{str(path)!r} is not a torchrl_mbrl checkpoint (no {_FORMAT_KEY!r} header)"
-        )
+        cfg = state.get("config") if isinstance(state, dict) else None
+        if isinstance(cfg, dict) and isinstance(cfg.get("algo"), str):
+            meta = {"kind": cfg["algo"], "version": "before 0.1.0 (no header)"}
+        else:
+            raise CheckpointError(
+                f"{str(path)!r} is not a torchrl_mbrl checkpoint (no {_FORMAT_KEY!r} header)"
+            )
     if meta.get("kind") != kind:
         hint = _LOADERS.get(str(meta.get("kind")), "its own loader")
         raise CheckpointError(
@@ -179,7 +193,69 @@ def load_checkpoint(
             f"{meta.get('version')}), not a {kind} file: use {hint}"
             + (f" instead of {loader}" if loader else "")
         )
+    missing = [k for k in required if k not in state]
+    if missing:
+        raise CheckpointError(
+            f"{str(path)!r} is a {kind} file saved by torchrl_mbrl {meta.get('version')} "
+            f"without {missing}; this is torchrl_mbrl {_package_version()}, which needs them: "
+            "re-create the file with this version's save()"
+        )
     return state
+
+
+def checkpoint_version(state: dict[str, Any]) -> str | None:
+    """The package version recorded in a state returned by :func:`load_checkpoint`."""
+    meta = state.get(_FORMAT_KEY)
+    return meta.get("version") if isinstance(meta, dict) else None
+
+
+def _reason(err: Exception) -> str:
+    # torch's weights_only message is a page long; its "WeightsUnpickler error" line says why.
+    lines = [ln.strip() for ln in str(err).splitlines() if ln.strip()]
+    for ln in lines:
+        if "WeightsUnpickler error" in ln:
+            return ln
+    return lines[0] if lines else type(err).__name__
+
+
+def _verify_zip(path: Path, size: int) -> None:
+    # torch.load does not check the CRCs of tensor entries: a flipped byte would load as a
+    # silently wrong weight. Reading the archive once with zipfile checks every entry.
+    try:
+        with zipfile.ZipFile(path) as zf:
+            bad = zf.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError):
+        return  # not a zip (legacy or crafted pickle, cut short): torch.load reports it
+    except Exception as err:  # a damaged entry header fails inside zipfile itself
+        bad = f"? ({err})"
+    if bad is not None:
+        raise CheckpointError(
+            f"{str(path)!r} is truncated or corrupt: zip entry {bad!r} is damaged (its CRC does "
+            f"not match; {size} bytes on disk). Restore the file from a good copy."
+        )
+
+
+def _diagnose(path: Path, size: int) -> str:
+    # torch files are zip archives: name what is missing or damaged in terms a user can act on.
+    if size == 0:
+        return "the file is empty (0 bytes)"
+    try:
+        with zipfile.ZipFile(path) as zf:
+            expected = sum(i.compress_size for i in zf.infolist())
+            bad = zf.testzip()
+            if bad is not None:
+                return f"zip entry {bad!r} is damaged ({size} bytes on disk)"
+            names = zf.namelist()
+            if not any(n.endswith("data.pkl") for n in names):
+                return f"zip entry 'data.pkl' is missing ({size} bytes on disk)"
+            return f"{size} bytes on disk, entries hold {expected} bytes"
+    except zipfile.BadZipFile:
+        return (
+            f"{size} bytes on disk and no zip end record: the file was cut short (an "
+            "interrupted copy or a full disk) or is not a torch file"
+        )
+    except Exception as err:  # a damaged entry header fails inside zipfile itself
+        return f"{size} bytes on disk, zip entries unreadable ({err})"
 
 
 _LOADERS = {

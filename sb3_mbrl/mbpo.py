@@ -5,34 +5,152 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
+import os
+import pathlib
 import time
+import warnings
 from collections.abc import Callable, Mapping
 from typing import Any, TypeVar
 
-import gymnasium as gym
 import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 from stable_baselines3.sac.policies import SACPolicy
 
-from sb3_mbrl.buffers import MixedReplayBuffer
+from sb3_mbrl.buffers import MixedReplayBuffer, ModelPool, _obs_map, _take
 
 __all__ = ["MBPO"]
 
 SelfMBPO = TypeVar("SelfMBPO", bound="MBPO")
 
 TerminationFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
+Obs = th.Tensor | dict[str, th.Tensor]
 
-_FLATTEN_FIX = (
-    "MBPO's model and MlpPolicy need a flat Box observation. Build goal envs with "
-    "torchrl_mbrl.envs.make_env(env_id) (or wrap them in "
-    "torchrl_mbrl.envs.FlattenGoalObservation), which flattens "
-    "[observation, achieved_goal, desired_goal]."
+GOAL_KEYS = ("observation", "achieved_goal", "desired_goal")
+
+#: Small-data rules (see the class docstring): below these many real transitions per unit the
+#: model fit and the rollout batch are scaled down; above them the configured values hold.
+FIT_ROWS_PER_EPOCH = 10
+ROLLOUTS_PER_REAL_ROW = 20
+MIN_FIT_EPOCHS = 10
+FULL_UPDATE_RATIO_ROWS = 5000
+
+_REFUSED = (
+    "MBPO's dynamics model needs a flat numeric state: Box (non-image) and MultiBinary "
+    "observations, or a Dict of them (its image/Discrete entries are then carried unchanged "
+    "through model branches). Images (CnnPolicy) and Discrete/MultiDiscrete observations "
+    "are not supported; use SB3's SAC for them"
 )
+
+
+def _is_vector(space: spaces.Space) -> bool:
+    if isinstance(space, spaces.MultiBinary):
+        return True
+    return isinstance(space, spaces.Box) and not is_image_space(space, check_channels=False)
+
+
+class _ObsLayout:
+    """How an observation space maps to the model's flat vectors (and back).
+
+    ``vector_keys``: the Box (non-image) / MultiBinary entries, in a fixed order (goal envs:
+    ``observation, achieved_goal, desired_goal`` first, then the dict's order); a flat vector
+    of them is what termination functions and a registered Task see. ``state_keys``: those the
+    dynamics model predicts (all vector keys but ``desired_goal``). ``carried_keys``: copied
+    unchanged from a branch's start state (``desired_goal``, image and discrete entries).
+    A non-dict space is one unnamed vector entry.
+    """
+
+    def __init__(self, space: spaces.Space) -> None:
+        self.is_dict = isinstance(space, spaces.Dict)
+        if not self.is_dict:
+            if not _is_vector(space):
+                raise ValueError(f"{_REFUSED}. Got observation space {space}.")
+            self.shapes: dict[str | None, tuple[int, ...]] = {None: tuple(space.shape)}
+            self.binary = {None: isinstance(space, spaces.MultiBinary)}
+            self.vector_keys: list[Any] = [None]
+            self.state_keys: list[Any] = [None]
+            self.carried_keys: list[str] = []
+            self.is_goal = False
+            return
+        entries = dict(space.spaces)
+        for key, sub in entries.items():
+            if isinstance(sub, (spaces.Dict, spaces.Tuple)):
+                raise ValueError(f"{_REFUSED}. Nested spaces are not supported (key {key!r}).")
+        self.is_goal = all(k in entries and _is_vector(entries[k]) for k in GOAL_KEYS)
+        order = (
+            [*GOAL_KEYS, *(k for k in entries if k not in GOAL_KEYS)]
+            if self.is_goal
+            else list(entries)
+        )
+        self.vector_keys = [k for k in order if _is_vector(entries[k])]
+        self.state_keys = [
+            k for k in self.vector_keys if not (self.is_goal and k == "desired_goal")
+        ]
+        self.carried_keys = [k for k in order if k not in self.state_keys]
+        if not self.state_keys:
+            raise ValueError(f"{_REFUSED}. The Dict {space} has no Box/MultiBinary entry to model.")
+        self.shapes = {k: tuple(entries[k].shape) for k in self.vector_keys}
+        self.binary = {k: isinstance(entries[k], spaces.MultiBinary) for k in self.vector_keys}
+
+    @property
+    def keys(self) -> list[str] | None:
+        """The saved key order (``None`` for a non-dict space)."""
+        return (
+            [*self.vector_keys, *(k for k in self.carried_keys if k not in self.vector_keys)]
+            if self.is_dict
+            else None
+        )
+
+    def dim(self, keys: list[Any]) -> int:
+        return int(sum(np.prod(self.shapes[k]) for k in keys))
+
+    def _get(self, obs: Any, key: Any) -> Any:
+        return obs if key is None else obs[key]
+
+    def flat(self, obs: Any, keys: list[Any]) -> th.Tensor:
+        """`[N, d]` float32 from observations `[N, *shape]` (a dict of them)."""
+        parts = [self._get(obs, k) for k in keys]
+        n = parts[0].shape[0]
+        return th.cat([th.as_tensor(p).reshape(n, -1).to(th.float32) for p in parts], dim=-1)
+
+    def state(self, obs: Any) -> th.Tensor:
+        return self.flat(obs, self.state_keys)
+
+    def full(self, obs: Any) -> th.Tensor:
+        return self.flat(obs, self.vector_keys)
+
+    def round_binary(self, state: th.Tensor) -> th.Tensor:
+        """MultiBinary entries of a predicted state thresholded to {0, 1}."""
+        if not any(self.binary[k] for k in self.state_keys):
+            return state
+        out, start = state.clone(), 0
+        for k in self.state_keys:
+            size = int(np.prod(self.shapes[k]))
+            if self.binary[k]:
+                out[:, start : start + size] = (state[:, start : start + size] >= 0.5).to(
+                    state.dtype
+                )
+            start += size
+        return out
+
+    def assemble(self, state: th.Tensor, template: Obs) -> Obs:
+        """Observations from a flat predicted state `[N, d]`; carried keys from ``template``."""
+        n = state.shape[0]
+        if not self.is_dict:
+            return state.reshape(n, *self.shapes[None])
+        assert isinstance(template, dict)
+        out, start = dict(template), 0
+        for k in self.state_keys:
+            size = int(np.prod(self.shapes[k]))
+            out[k] = state[:, start : start + size].reshape(n, *self.shapes[k])
+            start += size
+        return out
 
 
 class MBPO(SAC):
@@ -41,60 +159,67 @@ class MBPO(SAC):
 
     Paper: https://arxiv.org/abs/1906.08253 (Janner et al., 2019, "When to Trust Your Model").
 
-    ``MBPO("MlpPolicy", env, ...)`` is used exactly like ``SAC("MlpPolicy", env, ...)``. On top
+    ``MBPO("MlpPolicy", env, ...)`` is used exactly like ``SAC("MlpPolicy", env, ...)``: SAC's
+    parameters come first, positionally, in SAC's order; MBPO's own are keyword-only. On top
     of SAC, every ``model_train_freq`` env steps it
 
     1. fits a probabilistic dynamics-and-reward ensemble
-       (:class:`torchrl_mbrl.models.DynamicsModel`, ``learn_reward=True``, delta targets) on all
-       real transitions, with a holdout split and early stopping; the fitted model is
-       :attr:`dynamics_model`;
-    2. starts ``rollout_batch_size`` branches from real states sampled from the replay buffer
-       and rolls the current (stochastic) policy through the model for ``k`` steps, drawing an
-       elite member per transition (TS1, as the paper's model sampling); a branch stops early
-       when the task's termination function says so. ``k`` follows a global schedule by epoch
-       (``rollout_schedule``), not a per-state horizon;
-    3. stores the branch transitions in the model pool of a :class:`MixedReplayBuffer`; SAC's
-       minibatches then take ``real_ratio`` of their rows from real data and the rest from
-       the pool.
+       (:class:`torchrl_mbrl.models.DynamicsModel`, delta targets) on all real transitions,
+       with a holdout split and early stopping; the fitted model is :attr:`dynamics_model`;
+    2. starts branches from real states sampled from the replay buffer and rolls the current
+       (stochastic) policy through the model for ``k`` steps, drawing an elite member per
+       transition (TS1, as the paper's model sampling); a branch stops when the termination
+       function says so. ``k`` follows a global schedule by epoch (``rollout_schedule``);
+    3. stores the branch transitions in :attr:`model_pool`; SAC's minibatches take
+       ``real_ratio`` of their rows from the real buffer and the rest from the pool
+       (:class:`MixedReplayBuffer`).
 
-    Termination of model transitions comes from a task function (never a learned head):
-    by default the registered :class:`torchrl_mbrl.envs.Task` of the env's id. Model rows are
-    stored with that termination as ``done`` and ``timeout = 0``, so branches cut by the
-    rollout length still bootstrap.
+    The real buffer is whatever SAC would build (``replay_buffer_class`` /
+    ``replay_buffer_kwargs`` / ``n_steps`` / ``optimize_memory_usage`` behave as under SAC:
+    ``ReplayBuffer``, ``DictReplayBuffer``, ``NStepReplayBuffer``, ``HerReplayBuffer``, ...),
+    so n-step returns and HER relabelling apply to the real rows as under SAC. Model rows are
+    one-step transitions.
+
+    Observations: the model works on a flat vector of the Box (non-image) and MultiBinary
+    parts of the observation (multi-dimensional ones flattened; MultiBinary predictions are
+    thresholded to {0, 1}). For ``Dict`` observations the key order is fixed and saved
+    (:attr:`obs_keys`); for goal envs (``observation``/``achieved_goal``/``desired_goal``)
+    ``desired_goal`` is carried through a branch unchanged and model rewards come from the
+    env's own vectorised ``compute_reward``. Image and Discrete entries of a Dict are carried
+    unchanged through a branch (a warning says so). Refused at construction: image
+    observations (``CnnPolicy``) and Discrete/MultiDiscrete observations.
+
+    Termination of model transitions: ``termination_fn`` if given, else the registered
+    :class:`torchrl_mbrl.envs.Task` of the env's id, else (EXTENSION, NOT ORIGINAL MBPO, whose
+    code uses hand-written termination functions) a learned
+    :class:`torchrl_mbrl.models.TerminationModel` trained at every model fit on the real
+    terminations (time-limit truncations are not terminations), with one warning naming
+    ``termination_fn=``. Its holdout accuracy/precision/recall are logged under ``model/``.
+    Model rows are stored with the termination as ``done`` and no timeout, so branches cut by
+    the rollout length still bootstrap. Model rows holding NaN/inf are never stored (counted
+    in ``model/nonfinite_rows_cut``).
+
+    Small-data rule (``small_data_scaling=True``, the default; keeps short runs such as SB3's
+    own tests quick, and the configured values hold at scale): with ``n`` real transitions,
+
+    - a refit runs at most ``max(10, n // 10)`` epochs (the trainer's ``max_epochs`` holds
+      from ``10 * max_epochs`` transitions on, 3000 by default; an explicit
+      ``model_fit_kwargs["max_epochs"]`` always wins);
+    - a rollout starts ``min(rollout_batch_size, 20 * n)`` branches;
+    - each update round runs ``max(1, round(gradient_steps * min(1, n / 5000)))`` SAC
+      updates (a ``gradient_steps < 0`` setting is left alone).
+
+    All three reach the configured values by 5000 real transitions, where the paper's runs
+    start (its initial exploration); ``small_data_scaling=False`` uses them at every size.
 
     Actions: the replay buffer and the SAC networks work in the [-1, 1] scale; the dynamics
-    model and the task work in the env's own units. Real actions are unscaled before model
-    fitting, and branch actions are unscaled for the model/termination and stored scaled.
+    model and the task work in the env's own units (flattened for multi-dimensional Boxes).
 
-    :param policy: The policy model to use (``"MlpPolicy"`` or a ``SACPolicy`` subclass)
+    :param policy: The policy model to use (``"MlpPolicy"``, ``"MultiInputPolicy"`` or a
+        ``SACPolicy`` subclass)
     :param env: The environment to learn from (a gym env, a VecEnv, or an id; ids are built
         with :func:`torchrl_mbrl.envs.make_env`, which applies the task's make kwargs and
-        flattens goal dicts). Its action space must be a ``Box`` and its observation a flat ``Box``
-    :param rollout_schedule: ``(min_epoch, max_epoch, min_length, max_length)``: the branch
-        length rises linearly from ``min_length`` at ``min_epoch`` to ``max_length`` at
-        ``max_epoch``, with ``epoch = num_timesteps // epoch_length`` (default
-        ``(20, 150, 1, 15)``, the paper's Hopper schedule; a plain ``int`` fixes the length)
-    :param epoch_length: Env steps per MBPO epoch (default 1000)
-    :param model_train_freq: Fit the model and generate new branches every this many env steps
-        (default 250)
-    :param rollout_batch_size: Number of branches started per model rollout (default 100_000)
-    :param real_ratio: Fraction of every SAC minibatch drawn from real data (default 0.05)
-    :param model_retain_epochs: The model pool holds the branches of this many epochs
-        (default 1)
-    :param num_members: Ensemble size (default 7)
-    :param num_elites: Elite members used for branch rollouts (default 5)
-    :param ensemble_kwargs: Extra keyword arguments for the ``DynamicsModel`` (e.g.
-        ``hidden_sizes``, ``trainer_kwargs`` such as ``max_epochs``/``patience``, and
-        ``ensemble_kwargs`` for the ``GaussianEnsemble``)
-    :param termination_fn: ``(obs, action, next_obs) -> bool [...]`` in env units, batched
-        torch; or a ``Task``. Default: the registered task of the env's id
-    :param model_fit_kwargs: Extra keyword arguments for ``DynamicsModel.fit`` at each refit
-    :param rollout_disagreement_threshold: EXTENSION, NOT ORIGINAL MBPO (default ``None``:
-        off). When set, a branch also stops at a step whose ensemble disagreement, the mean
-        over output dims of ``epistemic_var / aleatoric_var`` of the next-state prediction,
-        exceeds this value; the transition is not stored. The schedule's length stays the cap
-    :param dynamics_model_class: Class of the dynamics model (default
-        :class:`torchrl_mbrl.models.DynamicsModel`; same constructor/``fit``/``sample`` contract)
+        flattens goal dicts unless the policy is ``"MultiInputPolicy"``)
     :param learning_rate: SAC learning rate (default 3e-4)
     :param buffer_size: Real replay buffer size (default 1_000_000)
     :param learning_starts: Random-action steps before SAC updates and the first model fit
@@ -105,18 +230,85 @@ class MBPO(SAC):
     :param train_freq: Update every ``train_freq`` env steps (default 1)
     :param gradient_steps: SAC updates per ``train_freq`` (default 20, MBPO's update-to-data
         ratio; SB3's SAC default is 1)
-    :param replay_buffer_class: Must be :class:`MixedReplayBuffer` or a subclass (default)
-    :param replay_buffer_kwargs: Extra keyword arguments for the replay buffer
-    :param sac_kwargs: Any other ``SAC`` argument (``ent_coef``, ``policy_kwargs``,
-        ``tensorboard_log``, ``verbose``, ``seed``, ``device``, ...)
+    :param action_noise: Action noise for exploration (as SAC)
+    :param replay_buffer_class: The real buffer's class (as SAC; default: chosen as SAC does)
+    :param replay_buffer_kwargs: Keyword arguments for the real buffer (as SAC)
+    :param optimize_memory_usage: As SAC (passed to the real buffer)
+    :param n_steps: n-step returns for the real rows (as SAC)
+    :param ent_coef: As SAC (default ``"auto"``)
+    :param target_update_interval: As SAC (default 1)
+    :param target_entropy: As SAC (default ``"auto"``)
+    :param use_sde: As SAC (default False)
+    :param sde_sample_freq: As SAC (default -1)
+    :param use_sde_at_warmup: As SAC (default False)
+    :param stats_window_size: As SAC (default 100)
+    :param tensorboard_log: As SAC
+    :param policy_kwargs: As SAC
+    :param verbose: As SAC
+    :param seed: As SAC; also seeds the dynamics model and the branch sampling
+    :param device: As SAC; the dynamics model, the termination model and the pool live there
+    :param rollout_schedule: ``(min_epoch, max_epoch, min_length, max_length)``: the branch
+        length rises linearly from ``min_length`` at ``min_epoch`` to ``max_length`` at
+        ``max_epoch``, with ``epoch = num_timesteps // epoch_length`` (default
+        ``(20, 150, 1, 15)``, the paper's Hopper schedule; a plain ``int`` fixes the length)
+    :param epoch_length: Env steps per MBPO epoch (default 1000)
+    :param model_train_freq: Fit the model and generate new branches every this many env steps
+        (default 250)
+    :param rollout_batch_size: Number of branches started per model rollout (default 100_000;
+        see the small-data rule)
+    :param real_ratio: Fraction of every SAC minibatch drawn from real data (default 0.05)
+    :param model_retain_epochs: The model pool holds the branches of this many epochs
+        (default 1)
+    :param num_members: Ensemble size (default 7)
+    :param num_elites: Elite members used for branch rollouts (default 5)
+    :param ensemble_kwargs: Extra keyword arguments for the ``DynamicsModel`` (e.g.
+        ``hidden_sizes``, ``trainer_kwargs`` such as ``max_epochs``/``patience``, and
+        ``ensemble_kwargs`` for the ``GaussianEnsemble``)
+    :param termination_fn: ``(obs, action, next_obs) -> bool [...]`` in env units, batched
+        torch, on the flat vector of :attr:`obs_keys`' vector entries; or a ``Task``.
+        Default: the registered task of the env's id, else a learned termination model
+    :param termination_kwargs: Extra keyword arguments for the learned
+        :class:`~torchrl_mbrl.models.TerminationModel` (``threshold``, ``steps``, ...)
+    :param model_fit_kwargs: Extra keyword arguments for ``DynamicsModel.fit`` at each refit
+    :param rollout_disagreement_threshold: EXTENSION, NOT ORIGINAL MBPO (default ``None``:
+        off). When set, a branch also stops at a step whose ensemble disagreement, the mean
+        over output dims of ``epistemic_var / aleatoric_var`` of the next-state prediction,
+        exceeds this value; the transition is not stored. The schedule's length stays the cap
+    :param dynamics_model_class: Class of the dynamics model (default
+        :class:`torchrl_mbrl.models.DynamicsModel`; same constructor/``fit``/``sample`` contract)
+    :param small_data_scaling: Apply the small-data rule above (default True)
     """
-
-    replay_buffer: MixedReplayBuffer
 
     def __init__(
         self,
         policy: str | type[SACPolicy],
         env: GymEnv | str | None,
+        learning_rate: float | Schedule = 3e-4,
+        buffer_size: int = 1_000_000,
+        learning_starts: int = 100,
+        batch_size: int = 256,
+        tau: float = 0.005,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 1,
+        gradient_steps: int = 20,
+        action_noise: ActionNoise | None = None,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        optimize_memory_usage: bool = False,
+        n_steps: int = 1,
+        ent_coef: str | float = "auto",
+        target_update_interval: int = 1,
+        target_entropy: str | float = "auto",
+        use_sde: bool = False,
+        sde_sample_freq: int = -1,
+        use_sde_at_warmup: bool = False,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
         *,
         rollout_schedule: tuple[int, int, int, int] | int = (20, 150, 1, 15),
         epoch_length: int = 1000,
@@ -128,31 +320,18 @@ class MBPO(SAC):
         num_elites: int = 5,
         ensemble_kwargs: dict[str, Any] | None = None,
         termination_fn: TerminationFn | Any | None = None,
+        termination_kwargs: dict[str, Any] | None = None,
         model_fit_kwargs: dict[str, Any] | None = None,
         rollout_disagreement_threshold: float | None = None,
         dynamics_model_class: type | None = None,
-        learning_rate: float | Schedule = 3e-4,
-        buffer_size: int = 1_000_000,
-        learning_starts: int = 100,
-        batch_size: int = 256,
-        tau: float = 0.005,
-        gamma: float = 0.99,
-        train_freq: int | tuple[int, str] = 1,
-        gradient_steps: int = 20,
-        replay_buffer_class: type[ReplayBuffer] | None = None,
-        replay_buffer_kwargs: dict[str, Any] | None = None,
-        optimize_memory_usage: bool = False,
-        _init_setup_model: bool = True,
-        **sac_kwargs: Any,
+        small_data_scaling: bool = True,
     ) -> None:
         if isinstance(env, str):
-            from torchrl_mbrl.envs import make_env
+            from torchrl_mbrl.envs import FlattenGoalObservation, make_env
 
             env = make_env(env)
-        if env is not None:
-            _check_spaces(env)
-        if optimize_memory_usage:
-            raise ValueError("MBPO needs optimize_memory_usage=False (timeouts must be handled).")
+            if policy == "MultiInputPolicy" and isinstance(env, FlattenGoalObservation):
+                env = env.env
         self.rollout_schedule = _check_schedule(rollout_schedule)
         for name, value in (
             ("epoch_length", epoch_length),
@@ -166,6 +345,8 @@ class MBPO(SAC):
             raise ValueError(
                 f"need 1 <= num_elites <= num_members, got {num_elites} and {num_members}."
             )
+        if not 0.0 <= real_ratio <= 1.0:
+            raise ValueError(f"real_ratio must be in [0, 1], got {real_ratio}.")
         self.epoch_length = int(epoch_length)
         self.model_train_freq = int(model_train_freq)
         self.rollout_batch_size = int(rollout_batch_size)
@@ -175,34 +356,61 @@ class MBPO(SAC):
         self.num_elites = int(num_elites)
         self.ensemble_kwargs = dict(ensemble_kwargs or {})
         self.termination_fn = termination_fn
+        self.termination_kwargs = dict(termination_kwargs or {})
         self.model_fit_kwargs = dict(model_fit_kwargs or {})
         self.rollout_disagreement_threshold = rollout_disagreement_threshold
         self.dynamics_model_class = dynamics_model_class
+        self.small_data_scaling = bool(small_data_scaling)
+        self.obs_keys: list[str] | None = None
         self._env_id: str | None = None
         self._last_model_train_step: int | None = None
         self._num_model_fits = 0
         # latest model/* values, kept after the logger dumps (read by sb3_mbrl.cli's rows)
         self.model_stats: dict[str, float] = {}
 
-        rb_kwargs = dict(replay_buffer_kwargs or {})
-        rb_kwargs.setdefault("real_ratio", self.real_ratio)
+        if replay_buffer_class is MixedReplayBuffer:
+            warnings.warn(
+                "replay_buffer_class=MixedReplayBuffer is deprecated: MBPO now composes the model "
+                "pool with the real buffer SAC would build; leave replay_buffer_class unset.",
+                DeprecationWarning,
+                stacklevel=2,
+            )
+            replay_buffer_class = None
+            replay_buffer_kwargs = dict(replay_buffer_kwargs or {})
+            replay_buffer_kwargs.pop("model_buffer_size", None)
+            self.real_ratio = float(replay_buffer_kwargs.pop("real_ratio", self.real_ratio))
         super().__init__(
             policy,
             env,  # type: ignore[arg-type]
-            learning_rate=learning_rate,
-            buffer_size=buffer_size,
-            learning_starts=learning_starts,
-            batch_size=batch_size,
-            tau=tau,
-            gamma=gamma,
-            train_freq=train_freq,
-            gradient_steps=gradient_steps,
-            replay_buffer_class=replay_buffer_class or MixedReplayBuffer,
-            replay_buffer_kwargs=rb_kwargs,
-            optimize_memory_usage=False,
+            learning_rate,
+            buffer_size,
+            learning_starts,
+            batch_size,
+            tau,
+            gamma,
+            train_freq,
+            gradient_steps,
+            action_noise,
+            replay_buffer_class,
+            replay_buffer_kwargs,
+            optimize_memory_usage,
+            n_steps,
+            ent_coef,
+            target_update_interval,
+            target_entropy,
+            use_sde,
+            sde_sample_freq,
+            use_sde_at_warmup,
+            stats_window_size,
+            tensorboard_log,
+            policy_kwargs,
+            verbose,
+            seed,
+            device,
             _init_setup_model=False,
-            **sac_kwargs,
         )
+        # SAC has checked the action space (AssertionError, as SAC); now the observation space.
+        self._layout = _ObsLayout(self.observation_space)
         if self.env is not None:
             self._env_id = _env_id(self.env)
         if _init_setup_model:
@@ -210,37 +418,46 @@ class MBPO(SAC):
 
     # --- setup -----------------------------------------------------------------------------
     def _setup_model(self) -> None:
-        if self.replay_buffer_class is None or not issubclass(
-            self.replay_buffer_class, MixedReplayBuffer
-        ):
-            got = getattr(self.replay_buffer_class, "__name__", self.replay_buffer_class)
+        layout = _ObsLayout(self.observation_space)
+        if self.obs_keys is not None and layout.keys != self.obs_keys:
             raise ValueError(
-                f"MBPO needs replay_buffer_class=MixedReplayBuffer (or a subclass), got {got}. "
-                "If you are loading a zip saved by plain SAC: it has no dynamics model, so "
-                "MBPO.load cannot restore it; warm-start instead with "
-                "MBPO('MlpPolicy', env, ...).set_parameters(path, exact_match=False)."
+                f"the saved model's Dict key order is {self.obs_keys}, this env gives "
+                f"{layout.keys}: use an env with the observation space it was trained on."
             )
-        if (
-            not isinstance(self.observation_space, spaces.Box)
-            or len(self.observation_space.shape) != 1
-        ):
-            raise ValueError(f"{_FLATTEN_FIX} Got observation space {self.observation_space}.")
+        self._layout = layout
+        self.obs_keys = layout.keys
         super()._setup_model()
-        self.obs_dim = int(self.observation_space.shape[0])
+        self.obs_dim = layout.dim(layout.state_keys)
         self.action_dim = int(np.prod(self.action_space.shape))
-        self._action_low = th.as_tensor(self.action_space.low, dtype=th.float32, device=self.device)
-        self._action_high = th.as_tensor(
-            self.action_space.high, dtype=th.float32, device=self.device
+        kw: dict[str, Any] = {"dtype": th.float32, "device": self.device}
+        self._action_low = th.as_tensor(self.action_space.low, **kw).reshape(-1)
+        self._action_high = th.as_tensor(self.action_space.high, **kw).reshape(-1)
+        carried = [k for k in layout.carried_keys if k != "desired_goal"]
+        if carried:
+            warnings.warn(
+                f"MBPO's model does not predict the Dict entries {carried} (images/discrete): "
+                "they are held at their start-state values through each model branch.",
+                stacklevel=2,
+            )
+        self._goal_reward = bool(
+            layout.is_goal and self.env is not None and _has_compute_reward(self.env)
         )
-        self._task, self._termination = self._resolve_termination()
+        self._task, self._termination, self.termination_model = self._resolve_termination()
         self.dynamics_model = self._make_dynamics_model()
         seed = 0 if self.seed is None else int(self.seed)
         self._rollout_generator = th.Generator(device=self.device)
         self._rollout_generator.manual_seed(seed + 1)
-        self.replay_buffer.resize_model_pool(self._model_pool_capacity(self.rollout_length))
+        self.model_pool = ModelPool(self.observation_space, self.action_dim, 0, device=self.device)
+        self.model_pool.resize(self._model_pool_capacity(self.rollout_length, self._num_real()))
 
-    def _resolve_termination(self) -> tuple[Any, TerminationFn]:
+    @property
+    def mixed_buffer(self) -> MixedReplayBuffer:
+        """The real replay buffer and :attr:`model_pool` as one sampler (what SAC trains on)."""
+        return MixedReplayBuffer(self.replay_buffer, self.model_pool, self.real_ratio, self.gamma)  # type: ignore[arg-type]
+
+    def _resolve_termination(self) -> tuple[Any, TerminationFn, th.nn.Module | None]:
         fn = self.termination_fn
+        full_dim = self._layout.dim(self._layout.vector_keys)
         task = None
         if self._env_id is not None:
             from torchrl_mbrl.envs import get_task
@@ -249,28 +466,35 @@ class MBPO(SAC):
                 task = get_task(self._env_id)
             except KeyError:
                 task = None
-        if task is not None and task.obs_dim != self.obs_dim:
-            raise ValueError(
-                f"the registered Task of {self._env_id} expects {task.obs_dim} observation dims, "
-                f"the env has {self.obs_dim}. Build the env with "
-                f"torchrl_mbrl.envs.make_env({self._env_id!r}) (it applies the task's make "
-                "kwargs), or pass termination_fn=... for this observation."
-            )
-        if fn is None:
-            if task is None:
+        if task is not None and task.obs_dim != full_dim:
+            if not self._layout.is_dict:
                 raise ValueError(
-                    f"MBPO found no termination function for env id {self._env_id!r}: pass "
-                    "termination_fn=(obs, action, next_obs) -> bool tensor (env units, batched "
-                    "torch), e.g. lambda o, a, n: torch.zeros(n.shape[:-1], dtype=torch.bool) "
-                    "for a task that never terminates, or register a torchrl_mbrl.envs.Task "
-                    "for the id."
+                    f"the registered Task of {self._env_id} expects {task.obs_dim} observation "
+                    f"dims, the env has {full_dim}. Build the env with "
+                    f"torchrl_mbrl.envs.make_env({self._env_id!r}) (it applies the task's make "
+                    "kwargs), or pass termination_fn=... for this observation."
                 )
-            return task, task.termination
-        if hasattr(fn, "termination") and hasattr(fn, "obs_dim"):  # a Task
-            return fn, fn.termination
-        if not callable(fn):
-            raise TypeError(f"termination_fn must be callable or a Task, got {type(fn)}.")
-        return task, fn
+            task = None
+        if fn is not None:
+            if hasattr(fn, "termination") and hasattr(fn, "obs_dim"):  # a Task
+                return fn, fn.termination, None
+            if not callable(fn):
+                raise TypeError(f"termination_fn must be callable or a Task, got {type(fn)}.")
+            return task, fn, None
+        if task is not None:
+            return task, task.termination, None
+        from torchrl_mbrl.models import TerminationModel
+
+        warnings.warn(
+            f"MBPO found no termination function for env id {self._env_id!r}: it learns one "
+            "from the real terminations (an extension, not original MBPO). Pass "
+            "termination_fn=(obs, action, next_obs) -> bool tensor to use the exact one.",
+            stacklevel=3,
+        )
+        kwargs = dict(self.termination_kwargs)
+        kwargs.setdefault("seed", (0 if self.seed is None else int(self.seed)) + 3)
+        model = TerminationModel(full_dim, device=self.device, **kwargs)
+        return None, model, model
 
     def _make_dynamics_model(self) -> th.nn.Module:
         cls = self.dynamics_model_class
@@ -279,13 +503,16 @@ class MBPO(SAC):
 
             cls = DynamicsModel
         kwargs = dict(self.ensemble_kwargs)
-        kwargs.setdefault("task", self._task)
+        task = self._task
+        if task is not None and (self._layout.is_dict or task.action_dim != self.action_dim):
+            task = None  # the model's state is not the task's observation
+        kwargs.setdefault("task", task)
         return cls(
             self.obs_dim,
             self.action_dim,
             num_members=self.num_members,
             num_elites=self.num_elites,
-            learn_reward=True,
+            learn_reward=not self._goal_reward,
             device=self.device,
             seed=self.seed,
             **kwargs,
@@ -306,18 +533,92 @@ class MBPO(SAC):
         frac = min(1.0, (self.epoch - min_epoch) / (max_epoch - min_epoch))
         return int(min_len + frac * (max_len - min_len))
 
-    def _model_pool_capacity(self, length: int) -> int:
+    def effective_rollout_batch_size(self, num_real: int) -> int:
+        """Branches per rollout with ``num_real`` real transitions (the small-data rule)."""
+        if not self.small_data_scaling:
+            return self.rollout_batch_size
+        return max(1, min(self.rollout_batch_size, ROLLOUTS_PER_REAL_ROW * int(num_real)))
+
+    def effective_gradient_steps(self, gradient_steps: int, num_real: int) -> int:
+        """SAC updates per round with ``num_real`` real transitions (the small-data rule)."""
+        if not self.small_data_scaling or gradient_steps <= 0:
+            return gradient_steps
+        frac = min(1.0, int(num_real) / FULL_UPDATE_RATIO_ROWS)
+        return max(1, round(gradient_steps * frac))
+
+    def effective_fit_epochs(self, num_real: int) -> int | None:
+        """Epoch cap of a refit on ``num_real`` transitions (``None``: the trainer's own)."""
+        if not self.small_data_scaling or "max_epochs" in self.model_fit_kwargs:
+            return None
+        trainer = getattr(self.dynamics_model, "trainer", None)
+        cap = getattr(trainer, "max_epochs", None)
+        if cap is None:
+            return None
+        return int(min(cap, max(MIN_FIT_EPOCHS, int(num_real) // FIT_ROWS_PER_EPOCH)))
+
+    def _model_pool_capacity(self, length: int, num_real: int) -> int:
         rollouts_per_epoch = max(1, self.epoch_length // self.model_train_freq)
-        return self.model_retain_epochs * rollouts_per_epoch * self.rollout_batch_size * length
+        batch = self.effective_rollout_batch_size(num_real)
+        return self.model_retain_epochs * rollouts_per_epoch * batch * length
+
+    # --- real data -------------------------------------------------------------------------
+    def _num_real(self) -> int:
+        rb = self.replay_buffer
+        return 0 if rb is None else int(rb.size() * rb.n_envs)
+
+    def _real_indices(self, steps: int | None = None) -> np.ndarray:
+        rb = self.replay_buffer
+        assert rb is not None
+        size = rb.size()
+        if steps is None:
+            idx = np.arange(size)
+        else:
+            steps = min(int(steps), size)
+            idx = np.arange(rb.pos - steps, rb.pos) % rb.buffer_size
+        if rb.optimize_memory_usage and rb.full:
+            idx = idx[idx != rb.pos]  # its observation was overwritten by the newest next_obs
+        return idx
+
+    def real_transitions(
+        self, steps: int | None = None
+    ) -> tuple[Any, np.ndarray, Any, np.ndarray, np.ndarray]:
+        """
+        The stored real transitions, flattened over envs.
+
+        :param steps: Only the newest this many env steps (default: all)
+        :return: ``(obs, action, next_obs, reward [N], terminated [N])``: observations
+            ``[N, *obs_shape]`` (a dict of them for Dict spaces), actions ``[N, a]`` in the
+            [-1, 1] scale, ``terminated = dones * (1 - timeouts)`` (truncations are not
+            terminations)
+        """
+        rb = self.replay_buffer
+        assert rb is not None
+        idx = self._real_indices(steps)
+        n = len(idx) * rb.n_envs
+
+        def rows(arr: np.ndarray) -> np.ndarray:
+            return arr[idx].reshape(n, *arr.shape[2:])
+
+        obs = _obs_map(rows, rb.observations)
+        if rb.optimize_memory_usage:
+            nxt = rb.observations[(idx + 1) % rb.buffer_size].reshape(n, *rb.observations.shape[2:])
+        else:
+            nxt = _obs_map(rows, rb.next_observations)
+        act = rows(rb.actions).reshape(n, -1)
+        rew = rows(rb.rewards).reshape(-1)
+        timeouts = rows(rb.timeouts) if getattr(rb, "handle_timeout_termination", False) else 0.0
+        done = (rows(rb.dones) * (1 - timeouts)).reshape(-1)
+        return obs, act, nxt, rew, done
 
     # --- training --------------------------------------------------------------------------
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
-        """Refit the model and refresh the model pool when due, then run SAC's updates."""
+        """Refit the model and refresh the model pool when due, then run SAC's updates on
+        mixed minibatches (:attr:`mixed_buffer`)."""
         last = self._last_model_train_step
         due = last is None or self.num_timesteps - last >= self.model_train_freq
         # the model needs a few rows to split off a holdout (learning_starts=0 reaches here
         # after one step); until then SAC trains on real data only
-        if due and self.replay_buffer.size() * self.replay_buffer.n_envs >= 10:
+        if due and self._num_real() >= 10:
             start = time.perf_counter()
             self.train_dynamics_model()
             fitted = time.perf_counter()
@@ -325,33 +626,55 @@ class MBPO(SAC):
             self._record("fit_time_s", fitted - start)
             self._record("rollout_time_s", time.perf_counter() - fitted)
             self._last_model_train_step = self.num_timesteps
-        self.replay_buffer.real_ratio = self.real_ratio
-        super().train(gradient_steps, batch_size)
+        real, mixed = self.replay_buffer, self.mixed_buffer
+        gradient_steps = self.effective_gradient_steps(gradient_steps, self._num_real())
+        # SAC's update samples `self.replay_buffer`: hand it the mixed view for this call only
+        self.replay_buffer = mixed  # type: ignore[assignment]
+        try:
+            super().train(gradient_steps, batch_size)
+        finally:
+            self.replay_buffer = real
 
     def _unscale_action(self, scaled: th.Tensor) -> th.Tensor:
         return self._action_low + 0.5 * (scaled + 1.0) * (self._action_high - self._action_low)
 
+    def _to_torch(self, obs: Any) -> Any:
+        return _obs_map(lambda a: th.as_tensor(a, device=self.device), obs)
+
     def train_dynamics_model(self) -> Any:
         """
-        Fit :attr:`dynamics_model` on every real transition in the replay buffer.
+        Fit :attr:`dynamics_model` (and the learned termination model, if any) on every real
+        transition in the replay buffer.
 
         :return: The model's fit report (also logged under ``model/``)
         """
         to = dict(device=self.device, dtype=th.float32)
         if self._num_model_fits > 0 and self._last_model_train_step is not None:
             self._log_fresh_calibration(self.num_timesteps - self._last_model_train_step)
-        obs, act, nxt, rew, _ = self.replay_buffer.real_transitions()
-        if obs.shape[0] < 2:
+        obs, act, nxt, rew, done = self.real_transitions()
+        if act.shape[0] < 2:
             raise ValueError("MBPO needs at least 2 real transitions before fitting the model.")
+        layout = self._layout
+        fit_kwargs = dict(self.model_fit_kwargs)
+        epochs = self.effective_fit_epochs(act.shape[0])
+        if epochs is not None:
+            fit_kwargs["max_epochs"] = epochs
         report = self.dynamics_model.fit(
-            th.as_tensor(obs, **to),
+            layout.state(obs).to(**to),
             self._unscale_action(th.as_tensor(act, **to)),
-            th.as_tensor(nxt, **to),
-            th.as_tensor(rew, **to),
-            **self.model_fit_kwargs,
+            layout.state(nxt).to(**to),
+            None if self._goal_reward else th.as_tensor(rew, **to),
+            **fit_kwargs,
         )
         self._num_model_fits += 1
         self._log_fit_report(report)
+        if self.termination_model is not None:
+            term = self.termination_model.fit(layout.full(nxt).to(**to), th.as_tensor(done, **to))
+            self._record("termination_terminal_rows", term.num_terminal)
+            for key in ("accuracy", "precision", "recall"):
+                value = getattr(term, f"holdout_{key}")
+                if math.isfinite(value):
+                    self._record(f"termination_holdout_{key}", value)
         return report
 
     def _record(self, key: str, value: float) -> None:
@@ -367,17 +690,16 @@ class MBPO(SAC):
         if steps < 1:
             return
         to = dict(device=self.device, dtype=th.float32)
-        obs, act, nxt, rew, _ = (
-            th.as_tensor(x, **to) for x in self.replay_buffer.latest_transitions(steps)
-        )
-        pred = self.dynamics_model.predict(obs, self._unscale_action(act))
-        err = nxt - pred.next_obs_mean
+        obs, act, nxt, rew, _ = self.real_transitions(steps)
+        obs_t, nxt_t = self._layout.state(obs).to(**to), self._layout.state(nxt).to(**to)
+        pred = self.dynamics_model.predict(obs_t, self._unscale_action(th.as_tensor(act, **to)))
+        err = nxt_t - pred.next_obs_mean
         z = err.abs() / pred.total_var.clamp_min(1e-12).sqrt()
         self._record("fresh_obs_mse", float(err.pow(2).mean()))
         self._record("fresh_coverage_68", float((z <= 1.0).float().mean()))
         self._record("fresh_coverage_95", float((z <= 1.96).float().mean()))
         if getattr(pred, "reward_mean", None) is not None:
-            reward_mse = float((rew - pred.reward_mean).pow(2).mean())
+            reward_mse = float((th.as_tensor(rew, **to) - pred.reward_mean).pow(2).mean())
             self._record("fresh_reward_mse", reward_mse)
 
     def _log_fit_report(self, report: Any) -> None:
@@ -392,68 +714,97 @@ class MBPO(SAC):
             elif isinstance(value, numbers.Real) and math.isfinite(float(value)):
                 self._record(key, float(value))
 
-    def _policy_obs(self, obs: th.Tensor) -> th.Tensor:
+    def _policy_obs(self, obs: Obs) -> Obs:
         # SAC learns on VecNormalize-normalised observations; the model pool keeps raw ones
-        # (like SB3's buffers), so normalise here in torch for the branch policy.
+        # (like SB3's buffers), so normalise here for the branch policy.
         env = self._vec_normalize_env
         if env is None or not isinstance(env, VecNormalize) or not env.norm_obs:
             return obs
+        if isinstance(obs, dict):
+            normed = env.normalize_obs({k: v.cpu().numpy() for k, v in obs.items()})
+            return {k: th.as_tensor(v, device=self.device) for k, v in normed.items()}  # type: ignore[union-attr]
         mean = th.as_tensor(env.obs_rms.mean, dtype=obs.dtype, device=obs.device)
         var = th.as_tensor(env.obs_rms.var, dtype=obs.dtype, device=obs.device)
         return th.clamp((obs - mean) / th.sqrt(var + env.epsilon), -env.clip_obs, env.clip_obs)
+
+    def _goal_rewards(self, next_obs: dict[str, th.Tensor]) -> th.Tensor:
+        achieved = next_obs["achieved_goal"].cpu().numpy()
+        desired = next_obs["desired_goal"].cpu().numpy()
+        infos = [{} for _ in range(achieved.shape[0])]
+        assert self.env is not None
+        reward = self.env.env_method("compute_reward", achieved, desired, infos, indices=[0])[0]
+        return th.as_tensor(np.asarray(reward, dtype=np.float32), device=self.device).reshape(-1)
 
     @th.no_grad()
     def generate_branches(self) -> dict[str, float]:
         """
         Roll the current policy through the model from real start states; fill the model pool.
 
-        All ``rollout_batch_size`` branches advance together, one batched policy call and one
-        batched model call per step, on torch tensors on ``device``. Terminated branches are
-        dropped from the following steps.
+        All branches advance together, one batched policy call and one batched model call per
+        step, on torch tensors on ``device``. Terminated branches, and rows with a non-finite
+        prediction, are dropped from the following steps; non-finite rows are never stored.
 
         :return: Rollout statistics (also logged under ``model/``)
         """
-        rb = self.replay_buffer
+        layout, pool = self._layout, self.model_pool
         length = self.rollout_length
-        rb.resize_model_pool(self._model_pool_capacity(length))
-        n_real = rb.size() * rb.n_envs
+        n_real = self._num_real()
+        pool.resize(self._model_pool_capacity(length, n_real))
+        batch = self.effective_rollout_batch_size(n_real)
         gen = self._rollout_generator
-        start = th.randint(n_real, (self.rollout_batch_size,), generator=gen, device=self.device)
-        all_obs = rb.observations[: rb.size()].reshape(n_real, -1)
-        obs = th.as_tensor(all_obs[start.cpu().numpy()], dtype=th.float32, device=self.device)
+        obs_all, *_ = self.real_transitions()
+        num_start = len(next(iter(obs_all.values()))) if isinstance(obs_all, dict) else len(obs_all)
+        start = th.randint(num_start, (batch,), generator=gen, device=self.device).cpu().numpy()
+        obs = self._to_torch(_take(obs_all, start))
 
         self.policy.set_training_mode(False)
-        num_rows, reward_sum, num_done, num_uncertain = 0, 0.0, 0, 0
+        num_rows, reward_sum, num_done, num_uncertain, num_cut = 0, 0.0, 0, 0, 0
         for _ in range(length):
-            if obs.shape[0] == 0:
+            n = int(layout.state(obs).shape[0])
+            if n == 0:
                 break
-            scaled = self.actor(self._policy_obs(obs), deterministic=False)
+            scaled = self.actor(self._policy_obs(obs), deterministic=False).reshape(n, -1)
             action = self._unscale_action(scaled)
-            next_obs, reward, _ = self.dynamics_model.sample(
-                obs, action, propagation="ts1", generator=gen
+            state = layout.state(obs).to(self.device)
+            next_state, reward, _ = self.dynamics_model.sample(
+                state, action, propagation="ts1", generator=gen
             )
-            if reward is None:
+            finite = th.isfinite(next_state).all(-1)
+            next_state = layout.round_binary(th.nan_to_num(next_state))
+            next_obs = layout.assemble(next_state, obs)
+            if self._goal_reward:
+                reward = self._goal_rewards(next_obs)  # type: ignore[arg-type]
+            elif reward is None:
                 raise ValueError("MBPO's dynamics model must learn the reward (learn_reward=True).")
-            done = self._termination(obs, action, next_obs).reshape(-1).to(th.bool)
-            keep = th.ones_like(done)
+            reward = reward.reshape(-1)
+            finite &= th.isfinite(reward)
+            done = self._termination(layout.full(obs), action, layout.full(next_obs))
+            done = done.reshape(-1).to(th.bool)
+            keep = finite.clone()
+            num_cut += int((~finite).sum())
             if self.rollout_disagreement_threshold is not None:
                 # Extension (not original MBPO): cut branches where the ensemble disagrees.
-                keep = self._disagreement(obs, action) <= self.rollout_disagreement_threshold
-                num_uncertain += int((~keep).sum())
+                certain = self._disagreement(state, action) <= self.rollout_disagreement_threshold
+                num_uncertain += int((finite & ~certain).sum())
+                keep &= certain
             if not bool(keep.all()):
-                obs, scaled, next_obs = obs[keep], scaled[keep], next_obs[keep]
-                reward, done = reward[keep], done[keep]
-            rb.add_model_rows(obs, scaled, next_obs, reward.reshape(-1), done)
-            num_rows += int(obs.shape[0])
+                sel = keep.nonzero().reshape(-1)
+                obs, next_obs = _take(obs, sel), _take(next_obs, sel)
+                scaled, reward, done = scaled[sel], reward[sel], done[sel]
+            num_cut += pool.add(obs, scaled, next_obs, reward, done)
+            num_rows += int(scaled.shape[0])
             reward_sum += float(reward.sum())
             num_done += int(done.sum())
-            obs = next_obs[~done]
+            alive = (~done).nonzero().reshape(-1)
+            obs = _take(next_obs, alive)
         stats = {
             "rollout_length": float(length),
+            "rollout_batch_size": float(batch),
             "branch_transitions": float(num_rows),
             "mean_branch_reward": reward_sum / max(num_rows, 1),
             "branch_termination_rate": num_done / max(num_rows, 1),
-            "model_pool_size": float(rb.model_size()),
+            "model_pool_size": float(pool.size()),
+            "nonfinite_rows_cut": float(num_cut),
             "epoch": float(self.epoch),
         }
         if self.rollout_disagreement_threshold is not None:
@@ -462,9 +813,46 @@ class MBPO(SAC):
             self._record(key, value)
         return stats
 
-    def _disagreement(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
-        pred = self.dynamics_model.predict(obs, action)
+    def _disagreement(self, state: th.Tensor, action: th.Tensor) -> th.Tensor:
+        pred = self.dynamics_model.predict(state, action)
         return (pred.epistemic_var / pred.aleatoric_var.clamp_min(1e-12)).mean(dim=-1)
+
+    # --- the model pool on disk ------------------------------------------------------------
+    def save_model_pool(self, path: str | os.PathLike[str]) -> None:
+        """Write :attr:`model_pool` to ``path`` (tensors only, loads with ``weights_only``)."""
+        self.model_pool.save(path)
+
+    def load_model_pool(self, path: str | os.PathLike[str]) -> None:
+        """Read a pool written by :meth:`save_model_pool`; never unpickles objects."""
+        self.model_pool.load(path)
+
+    @staticmethod
+    def _pool_path(path: Any) -> pathlib.Path | None:
+        if isinstance(path, (str, os.PathLike)):
+            p = pathlib.Path(path)
+            return p.with_name(p.name + ".model_pool.pt")
+        return None
+
+    def save_replay_buffer(self, path: Any) -> None:
+        """
+        Save the real replay buffer as SB3 does (a pickle, of the user's buffer class) and, for
+        a file path, the model pool beside it as ``<path>.model_pool.pt`` (tensors only).
+        """
+        super().save_replay_buffer(path)
+        pool_path = self._pool_path(path)
+        if pool_path is not None:
+            suffix = "" if str(path).endswith(".pkl") else ".pkl"
+            self.save_model_pool(self._pool_path(str(path) + suffix) or pool_path)
+
+    def load_replay_buffer(self, path: Any, truncate_last_traj: bool = True) -> None:
+        """Load a replay buffer saved by :meth:`save_replay_buffer` (and its model pool, when
+        ``<path>.model_pool.pt`` exists). The pickle part is trusted as SB3's is."""
+        super().load_replay_buffer(path, truncate_last_traj)
+        if isinstance(path, (str, os.PathLike)):
+            suffix = "" if str(path).endswith(".pkl") else ".pkl"
+            pool_path = self._pool_path(str(path) + suffix)
+            if pool_path is not None and pool_path.is_file():
+                self.load_model_pool(pool_path)
 
     # --- save / load -----------------------------------------------------------------------
     def _dynamics_optimizer_name(self) -> str | None:
@@ -479,10 +867,25 @@ class MBPO(SAC):
                 return f"dynamics_model.{name}"
         return None
 
+    def _int_state_names(self) -> list[str]:
+        """Non-float tensors of our modules (elite indices): saved as torch variables, kept out
+        of :meth:`get_parameters`."""
+        model = self.__dict__.get("dynamics_model")
+        if model is None:
+            return []
+        return [
+            f"dynamics_model.{k}"
+            for k, v in model.state_dict().items()
+            if not v.is_floating_point()
+        ]
+
     def _excluded_save_params(self) -> list[str]:
         return [
             *super()._excluded_save_params(),
             "dynamics_model",
+            "termination_model",
+            "model_pool",
+            "_layout",
             "_task",
             "_termination",
             "_rollout_generator",
@@ -496,7 +899,19 @@ class MBPO(SAC):
         optim = self._dynamics_optimizer_name()
         if optim is not None:
             state_dicts.append(optim)
-        return state_dicts, variables
+        if self.__dict__.get("termination_model") is not None:
+            state_dicts += ["termination_model", "termination_model.optimizer"]
+        return state_dicts, [*variables, *self._int_state_names()]
+
+    def get_parameters(self) -> dict[str, dict]:
+        """SB3's parameter dicts; only float tensors for the dynamics model (its integer
+        elite indices are saved alongside, as a torch variable)."""
+        params = super().get_parameters()
+        if "dynamics_model" in params:
+            params["dynamics_model"] = {
+                k: v for k, v in params["dynamics_model"].items() if v.is_floating_point()
+            }
+        return params
 
     def set_parameters(
         self,
@@ -522,7 +937,14 @@ class MBPO(SAC):
                 "SAC, not MBPO. To warm-start MBPO from a SAC agent, call "
                 "MBPO('MlpPolicy', env, ...).set_parameters(path, exact_match=False)."
             )
-        super().set_parameters(dict(params), exact_match=exact_match, device=device)
+        params = dict(params)
+        model = self.__dict__.get("dynamics_model")
+        if model is not None and isinstance(params.get("dynamics_model"), Mapping):
+            # get_parameters() leaves out the integer elite indices: keep the current ones
+            # (load() then restores the saved ones from the torch variables)
+            current = {k: v for k, v in model.state_dict().items() if not v.is_floating_point()}
+            params["dynamics_model"] = {**current, **params["dynamics_model"]}
+        super().set_parameters(params, exact_match=exact_match, device=device)
 
 
 # --- helpers ---------------------------------------------------------------------------------
@@ -544,17 +966,11 @@ def _check_schedule(schedule: tuple[int, int, int, int] | int) -> tuple[int, int
     return schedule  # type: ignore[return-value]
 
 
-def _check_spaces(env: gym.Env | VecEnv) -> None:
-    act, obs = env.action_space, env.observation_space
-    if not isinstance(act, spaces.Box):
-        raise ValueError(
-            f"MBPO (like SAC) needs a continuous Box action space, got {act}. Use an env with "
-            "continuous actions, or a discrete-action algorithm such as SB3's DQN or PPO."
-        )
-    if isinstance(obs, spaces.Dict):
-        raise ValueError(f"{_FLATTEN_FIX} Got a Dict observation space {obs}.")
-    if not isinstance(obs, spaces.Box) or len(obs.shape) != 1:
-        raise ValueError(f"MBPO needs a flat Box observation space, got {obs}.")
+def _has_compute_reward(env: VecEnv) -> bool:
+    try:
+        return bool(env.has_attr("compute_reward"))
+    except (AttributeError, IndexError):
+        return False
 
 
 def _env_id(env: VecEnv) -> str | None:

@@ -10,6 +10,7 @@ from torchrl_mbrl.models.metrics import (
     mixture_nll,
     open_loop_error,
 )
+from torchrl_mbrl.models.termination import TerminationModel, TerminationReport
 from torchrl_mbrl.models.training import EnsembleTrainer, FitReport
 
 __all__ = [
@@ -22,6 +23,8 @@ __all__ = [
     "FitReport",
     "GaussianEnsemble",
     "OpenLoopError",
+    "TerminationModel",
+    "TerminationReport",
     "calibration",
     "evaluate_dynamics",
     "gaussian_nll",

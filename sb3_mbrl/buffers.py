@@ -199,6 +199,8 @@ class ModelPool:
         :return: How many rows were cut for non-finite values
         """
         n = int(action.shape[0])
+        if n == 0:
+            return 0
         self._check_obs("obs", obs, n)
         self._check_obs("next_obs", next_obs, n)
         if action.shape != (n, self.action_dim):
@@ -212,7 +214,9 @@ class ModelPool:
         for part in (obs, next_obs):
             for t in part.values() if isinstance(part, dict) else (part,):
                 if t.is_floating_point():
-                    finite &= th.isfinite(t.reshape(n, -1)).all(-1).to(finite.device)
+                    finite &= (
+                        th.isfinite(t.reshape(n, -1)).all(-1).to(finite.device) if n else finite
+                    )
         cut = int(n - finite.sum())
         if cut:
             keep = finite.nonzero().reshape(-1)

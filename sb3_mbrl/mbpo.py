@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import numbers
 import os
@@ -27,6 +28,8 @@ from sb3_mbrl.buffers import MixedReplayBuffer, ModelPool, _obs_map, _take
 
 __all__ = ["MBPO"]
 
+_LOG = logging.getLogger(__name__)
+
 SelfMBPO = TypeVar("SelfMBPO", bound="MBPO")
 
 TerminationFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
@@ -38,7 +41,7 @@ GOAL_KEYS = ("observation", "achieved_goal", "desired_goal")
 #: model fit and the rollout batch are scaled down; above them the configured values hold.
 FIT_ROWS_PER_EPOCH = 10
 ROLLOUTS_PER_REAL_ROW = 20
-MIN_FIT_EPOCHS = 10
+MIN_FIT_STEPS = 100
 FULL_UPDATE_RATIO_ROWS = 5000
 
 _REFUSED = (
@@ -53,6 +56,12 @@ def _is_vector(space: spaces.Space) -> bool:
     if isinstance(space, spaces.MultiBinary):
         return True
     return isinstance(space, spaces.Box) and not is_image_space(space, check_channels=False)
+
+
+class _NotAnMBPOFileError(ValueError, RuntimeError):
+    # also a RuntimeError: SB3's load() re-raises those unchanged (its ValueError handler
+    # would replace the message by a KeyError about DQN's optimizer)
+    pass
 
 
 class _ObsLayout:
@@ -115,9 +124,10 @@ class _ObsLayout:
 
     def flat(self, obs: Any, keys: list[Any]) -> th.Tensor:
         """`[N, d]` float32 from observations `[N, *shape]` (a dict of them)."""
-        parts = [self._get(obs, k) for k in keys]
+        parts = [th.as_tensor(self._get(obs, k)) for k in keys]
         n = parts[0].shape[0]
-        return th.cat([th.as_tensor(p).reshape(n, -1).to(th.float32) for p in parts], dim=-1)
+        sizes = [int(np.prod(self.shapes[k])) for k in keys]
+        return th.cat([p.reshape(n, d).to(th.float32) for p, d in zip(parts, sizes)], dim=-1)
 
     def state(self, obs: Any) -> th.Tensor:
         return self.flat(obs, self.state_keys)
@@ -202,9 +212,9 @@ class MBPO(SAC):
     Small-data rule (``small_data_scaling=True``, the default; keeps short runs such as SB3's
     own tests quick, and the configured values hold at scale): with ``n`` real transitions,
 
-    - a refit runs at most ``max(10, n // 10)`` epochs (the trainer's ``max_epochs`` holds
-      from ``10 * max_epochs`` transitions on, 3000 by default; an explicit
-      ``model_fit_kwargs["max_epochs"]`` always wins);
+    - a refit runs at most ``max(n // 10, epochs of 100 optimiser steps)`` epochs (the
+      trainer's ``max_epochs`` holds from ``10 * max_epochs`` transitions on, 3000 by default;
+      an explicit ``model_fit_kwargs["max_epochs"]`` always wins);
     - a rollout starts ``min(rollout_batch_size, 20 * n)`` branches;
     - each update round runs ``max(1, round(gradient_steps * min(1, n / 5000)))`` SAC
       updates (a ``gradient_steps < 0`` setting is left alone).
@@ -410,7 +420,8 @@ class MBPO(SAC):
             _init_setup_model=False,
         )
         # SAC has checked the action space (AssertionError, as SAC); now the observation space.
-        self._layout = _ObsLayout(self.observation_space)
+        if getattr(self, "observation_space", None) is not None:
+            self._layout = _ObsLayout(self.observation_space)
         if self.env is not None:
             self._env_id = _env_id(self.env)
         if _init_setup_model:
@@ -434,10 +445,10 @@ class MBPO(SAC):
         self._action_high = th.as_tensor(self.action_space.high, **kw).reshape(-1)
         carried = [k for k in layout.carried_keys if k != "desired_goal"]
         if carried:
-            warnings.warn(
-                f"MBPO's model does not predict the Dict entries {carried} (images/discrete): "
-                "they are held at their start-state values through each model branch.",
-                stacklevel=2,
+            _LOG.warning(
+                "MBPO's model does not predict the Dict entries %s (images/discrete): they are "
+                "held at their start-state values through each model branch.",
+                carried,
             )
         self._goal_reward = bool(
             layout.is_goal and self.env is not None and _has_compute_reward(self.env)
@@ -485,11 +496,12 @@ class MBPO(SAC):
             return task, task.termination, None
         from torchrl_mbrl.models import TerminationModel
 
-        warnings.warn(
-            f"MBPO found no termination function for env id {self._env_id!r}: it learns one "
-            "from the real terminations (an extension, not original MBPO). Pass "
-            "termination_fn=(obs, action, next_obs) -> bool tensor to use the exact one.",
-            stacklevel=3,
+        # logged, not warnings.warn: SB3's own tests assert that SAC's code paths stay silent
+        _LOG.warning(
+            "MBPO found no termination function for env id %r: it learns one from the real "
+            "terminations (an extension, not original MBPO). Pass termination_fn=(obs, action, "
+            "next_obs) -> bool tensor to use the exact one.",
+            self._env_id,
         )
         kwargs = dict(self.termination_kwargs)
         kwargs.setdefault("seed", (0 if self.seed is None else int(self.seed)) + 3)
@@ -541,7 +553,7 @@ class MBPO(SAC):
 
     def effective_gradient_steps(self, gradient_steps: int, num_real: int) -> int:
         """SAC updates per round with ``num_real`` real transitions (the small-data rule)."""
-        if not self.small_data_scaling or gradient_steps <= 0:
+        if not self.small_data_scaling or self.gradient_steps <= 0:  # -1: as many as steps
             return gradient_steps
         frac = min(1.0, int(num_real) / FULL_UPDATE_RATIO_ROWS)
         return max(1, round(gradient_steps * frac))
@@ -554,7 +566,10 @@ class MBPO(SAC):
         cap = getattr(trainer, "max_epochs", None)
         if cap is None:
             return None
-        return int(min(cap, max(MIN_FIT_EPOCHS, int(num_real) // FIT_ROWS_PER_EPOCH)))
+        num_train = max(1, int(num_real * (1.0 - getattr(trainer, "holdout_ratio", 0.2))))
+        steps_per_epoch = math.ceil(num_train / max(1, getattr(trainer, "batch_size", 256)))
+        floor = math.ceil(MIN_FIT_STEPS / steps_per_epoch)
+        return int(min(cap, max(floor, int(num_real) // FIT_ROWS_PER_EPOCH)))
 
     def _model_pool_capacity(self, length: int, num_real: int) -> int:
         rollouts_per_epoch = max(1, self.epoch_length // self.model_train_freq)
@@ -763,7 +778,9 @@ class MBPO(SAC):
             n = int(layout.state(obs).shape[0])
             if n == 0:
                 break
-            scaled = self.actor(self._policy_obs(obs), deterministic=False).reshape(n, -1)
+            scaled = self.actor(self._policy_obs(obs), deterministic=False).reshape(
+                n, self.action_dim
+            )
             action = self._unscale_action(scaled)
             state = layout.state(obs).to(self.device)
             next_state, reward, _ = self.dynamics_model.sample(
@@ -932,7 +949,7 @@ class MBPO(SAC):
 
             _, params, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)
         if exact_match and "dynamics_model" not in params:
-            raise ValueError(
+            raise _NotAnMBPOFileError(
                 "these parameters have no 'dynamics_model': they were probably saved by plain "
                 "SAC, not MBPO. To warm-start MBPO from a SAC agent, call "
                 "MBPO('MlpPolicy', env, ...).set_parameters(path, exact_match=False)."

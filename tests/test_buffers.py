@@ -1,25 +1,26 @@
-"""MixedReplayBuffer: SB3 real buffer + model pool, mixed sampling, slices, pickling."""
+"""ModelPool and MixedReplayBuffer: the model pool beside the user's own SB3 real buffer."""
 
 from __future__ import annotations
 
-import pickle
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from gymnasium import spaces
+from stable_baselines3.common.buffers import DictReplayBuffer, NStepReplayBuffer, ReplayBuffer
 
-from sb3_mbrl import MixedReplayBuffer
+from sb3_mbrl import MixedReplayBuffer, ModelPool
+from torchrl_mbrl.io import CheckpointError
 
 OBS = spaces.Box(-np.inf, np.inf, (3,), np.float32)
 ACT = spaces.Box(-2.0, 2.0, (2,), np.float32)
+DICT_OBS = spaces.Dict(
+    {"vec": spaces.Box(-1.0, 1.0, (2,), np.float32), "img": spaces.Box(0, 255, (1, 4, 4), np.uint8)}
+)
 
 
-def _buffer(device: torch.device, n_envs: int = 1, **kw) -> MixedReplayBuffer:
-    return MixedReplayBuffer(100, OBS, ACT, device=device, n_envs=n_envs, **kw)
-
-
-def _fill_real(buf: MixedReplayBuffer, steps: int, timeout_at: int | None = None) -> None:
+def _fill_real(buf: ReplayBuffer, steps: int, timeout_at: int | None = None) -> None:
     for t in range(steps):
         obs = np.full((buf.n_envs, 3), t, np.float32)
         infos = [{"TimeLimit.truncated": t == timeout_at} for _ in range(buf.n_envs)]
@@ -33,107 +34,150 @@ def _model_rows(n: int, start: float = 1000.0) -> tuple[torch.Tensor, ...]:
     return obs, torch.full((n, 2), 0.5), obs + 0.1, -torch.ones(n), done
 
 
-class TestMixedReplayBuffer:
-    def test_real_only_until_pool_has_rows(self, device: torch.device) -> None:
-        buf = _buffer(device, model_buffer_size=50, real_ratio=0.25)
-        _fill_real(buf, 10)
-        batch = buf.sample(64)
-        assert batch.observations.shape == (64, 3)
-        assert bool((batch.observations < 100).all())  # all real
-        assert buf.num_real_samples(64) == 64
+def _mixed(
+    device: torch.device, pool_size: int = 50, ratio: float = 0.25, **kw
+) -> MixedReplayBuffer:
+    real = kw.pop("real", None) or ReplayBuffer(100, OBS, ACT, device=device)
+    return MixedReplayBuffer(real, ModelPool(OBS, 2, pool_size, device=device), real_ratio=ratio)
 
-    @pytest.mark.parametrize("n_envs", [1, 3])
-    def test_mixed_batch_has_real_fraction(self, device: torch.device, n_envs: int) -> None:
-        np.random.seed(0)  # noqa: NPY002  (SB3 samples with the global generator)
-        buf = _buffer(device, n_envs=n_envs, model_buffer_size=50, real_ratio=0.25)
-        _fill_real(buf, 10)
-        buf.add_model_rows(*_model_rows(20))
-        batch = buf.sample(200)
-        is_model = batch.observations[:, 0] >= 1000
-        assert int((~is_model).sum()) == 50  # round(0.25 * 200) real rows
-        assert int(is_model.sum()) == 150
-        assert batch.observations.device.type == device.type
-        assert batch.rewards.shape == batch.dones.shape == (200, 1)
-        # model rows keep their own reward and next obs (not mixed up with real fields)
-        assert bool((batch.rewards[is_model] == -1).all())
-        torch.testing.assert_close(
-            batch.next_observations[is_model], batch.observations[is_model] + 0.1
-        )
 
-    def test_model_rows_carry_terminations_and_no_timeouts(self, device: torch.device) -> None:
-        buf = _buffer(device, model_buffer_size=50, real_ratio=0.0)
-        _fill_real(buf, 5)
-        obs, act, nxt, rew, done = _model_rows(20)
-        buf.add_model_rows(obs, act, nxt, rew, done)
-        pool = buf.model_pool()
-        assert torch.equal(pool["dones"].cpu(), done.float())
-        assert bool((pool["timeouts"] == 0).all())
-        batch = buf.sample(500)
-        expected = (batch.observations[:, 0] - 1000).long() % 2 == 0
-        assert torch.equal(batch.dones[:, 0].bool(), expected)
-
-    def test_real_timeouts_are_not_terminations(self, device: torch.device) -> None:
-        # SB3 semantics: a time-limit truncation is stored as done but sampled as not done.
-        buf = _buffer(device)
-        _fill_real(buf, 8, timeout_at=5)
-        _obs, _act, _nxt, _rew, done = buf.real_transitions()
-        assert done[3] == 1 and done[5] == 0
-        batch = buf.sample(400)
-        t = batch.observations[:, 0].long()
-        assert bool((batch.dones[t == 5] == 0).all()) and bool((batch.dones[t == 3] == 1).all())
-
+class TestModelPool:
     def test_ring_writes_slices_and_keeps_newest(self, device: torch.device) -> None:
-        buf = _buffer(device, model_buffer_size=8)
-        buf.add_model_rows(*_model_rows(5, start=0))
-        buf.add_model_rows(*_model_rows(5, start=100))  # wraps around
-        assert buf.model_size() == 8 and buf.model_full
-        kept = buf.model_pool()["observations"][:, 0].cpu().tolist()
-        assert kept == [2.0, 3.0, 4.0, 100.0, 101.0, 102.0, 103.0, 104.0]
-        buf.add_model_rows(*_model_rows(20, start=500))  # more rows than capacity
-        assert buf.model_pool()["observations"][:, 0].cpu().tolist() == [
-            512.0 + i for i in range(8)
-        ]
+        pool = ModelPool(OBS, 2, 10, device=device)
+        pool.add(*_model_rows(7, start=0.0))
+        pool.add(*_model_rows(7, start=100.0))  # wraps around
+        assert pool.size() == 10 and pool.full
+        first = pool.rows()["observations"][:, 0]
+        assert first.tolist() == [4.0, 5.0, 6.0, *(100.0 + i for i in range(7))]
+        pool.add(*_model_rows(25, start=500.0))  # more than the capacity: the newest 10
+        assert pool.rows()["observations"][:, 0].tolist() == [515.0 + i for i in range(10)]
+
+    def test_rows_carry_terminations_and_no_timeouts(self, device: torch.device) -> None:
+        pool = ModelPool(OBS, 2, 10, device=device)
+        pool.add(*_model_rows(4))
+        rows = pool.rows()
+        assert rows["dones"].tolist() == [1.0, 0.0, 1.0, 0.0]
+        assert rows["timeouts"].tolist() == [0.0] * 4
 
     def test_resize_keeps_newest_rows(self, device: torch.device) -> None:
-        buf = _buffer(device, model_buffer_size=10)
-        buf.add_model_rows(*_model_rows(7, start=0))
-        buf.resize_model_pool(4)
-        assert buf.model_pool()["observations"][:, 0].cpu().tolist() == [3.0, 4.0, 5.0, 6.0]
-        buf.resize_model_pool(30)
-        assert buf.model_size() == 4 and buf.model_buffer_size == 30
-        buf.add_model_rows(*_model_rows(2, start=50))
-        assert buf.model_pool()["observations"][:, 0].cpu().tolist() == [3, 4, 5, 6, 50, 51]
+        pool = ModelPool(OBS, 2, 10, device=device)
+        pool.add(*_model_rows(8, start=0.0))
+        pool.resize(3)
+        assert pool.capacity == 3 and pool.rows()["observations"][:, 0].tolist() == [5.0, 6.0, 7.0]
+        pool.resize(20)
+        assert pool.size() == 3
 
-    def test_pickles_with_both_pools(self, device: torch.device) -> None:
-        buf = _buffer(device, model_buffer_size=50, real_ratio=0.5)
-        _fill_real(buf, 10)
-        buf.add_model_rows(*_model_rows(20))
-        clone = pickle.loads(pickle.dumps(buf))
-        assert clone.size() == 10 and clone.model_size() == 20 and clone.real_ratio == 0.5
-        np.testing.assert_array_equal(clone.observations, buf.observations)
-        for key, value in buf.model_pool().items():
-            torch.testing.assert_close(clone.model_pool()[key], value)
+    def test_non_finite_rows_are_cut_and_counted(self, device: torch.device) -> None:
+        # issue 16: model branches with NaN/inf are never stored
+        pool = ModelPool(OBS, 2, 10, device=device)
+        obs, act, nxt, rew, done = _model_rows(5)
+        nxt = nxt.clone()
+        nxt[1, 2] = float("nan")
+        rew = rew.clone()
+        rew[3] = float("inf")
+        assert pool.add(obs, act, nxt, rew, done) == 2
+        rows = pool.rows()
+        assert pool.size() == 3 and rows["observations"][:, 0].tolist() == [1000.0, 1002.0, 1004.0]
+        assert all(bool(torch.isfinite(v).all()) for v in rows.values())  # type: ignore[arg-type]
 
-    def test_device_move_moves_pool(self) -> None:
-        buf = _buffer(torch.device("cpu"), model_buffer_size=5)
-        buf.device = torch.device("cpu")
-        assert buf.model_observations.device.type == "cpu"
+    def test_dict_observations_keep_layout_and_dtype(self, device: torch.device) -> None:
+        pool = ModelPool(DICT_OBS, 2, 8, device=device)
+        obs = {
+            "vec": torch.randn(4, 2),
+            "img": torch.randint(0, 255, (4, 1, 4, 4), dtype=torch.uint8),
+        }
+        pool.add(obs, torch.zeros(4, 2), obs, torch.zeros(4), torch.zeros(4))
+        rows = pool.rows()
+        assert rows["observations"]["img"].dtype == torch.uint8  # type: ignore[index]
+        torch.testing.assert_close(rows["observations"]["vec"].cpu(), obs["vec"])  # type: ignore[index]
 
-    def test_bad_input_fails_early(self, device: torch.device) -> None:
-        with pytest.raises(TypeError, match="make_env"):
-            MixedReplayBuffer(10, spaces.Dict({"observation": OBS}), ACT, device=device)
-        with pytest.raises(ValueError, match="optimize_memory_usage"):
-            MixedReplayBuffer(
-                10, OBS, ACT, optimize_memory_usage=True, handle_timeout_termination=False
-            )
-        buf = _buffer(device, model_buffer_size=5)
+    def test_bad_shapes_fail_early(self, device: torch.device) -> None:
+        pool = ModelPool(OBS, 2, 8, device=device)
         obs, act, nxt, rew, done = _model_rows(4)
+        with pytest.raises(ValueError, match="obs"):
+            pool.add(obs[:, :2], act, nxt, rew, done)
         with pytest.raises(ValueError, match="action"):
-            buf.add_model_rows(obs, act[:, :1], nxt, rew, done)
+            pool.add(obs, act[:, :1], nxt, rew, done)
+        with pytest.raises(ValueError, match="one entry per row"):
+            pool.add(obs, act, nxt, rew[:3], done)
 
-    def test_latest_transitions_wrap_around(self, device: torch.device) -> None:
-        buf = MixedReplayBuffer(5, OBS, ACT, device=device)
-        _fill_real(buf, 7)  # ring of 5: holds steps 2..6, newest at index 1
-        obs, *_ = buf.latest_transitions(3)
-        assert obs[:, 0].tolist() == [4.0, 5.0, 6.0]
-        assert buf.real_transitions()[0].shape == (5, 3)
+    def test_save_load_round_trip_without_unpickling(self, tmp_path: Path) -> None:
+        pool = ModelPool(DICT_OBS, 2, 8)
+        obs = {
+            "vec": torch.randn(5, 2),
+            "img": torch.randint(0, 255, (5, 1, 4, 4), dtype=torch.uint8),
+        }
+        pool.add(obs, torch.rand(5, 2), obs, torch.randn(5), torch.ones(5))
+        pool.save(tmp_path / "pool.pt")
+        # the file loads with torch's weights_only loader: no object is unpickled
+        torch.load(tmp_path / "pool.pt", weights_only=True)
+        other = ModelPool(DICT_OBS, 2, 0)
+        other.load(tmp_path / "pool.pt")
+        assert other.capacity == 8 and other.size() == 5
+        for key in ("actions", "rewards", "dones"):
+            torch.testing.assert_close(other.rows()[key], pool.rows()[key])
+        for key in ("vec", "img"):
+            assert torch.equal(other.rows()["observations"][key], obs[key])  # type: ignore[index]
+
+    def test_load_refuses_other_files(self, tmp_path: Path) -> None:
+        torch.save({"a": torch.zeros(1)}, tmp_path / "other.pt")
+        with pytest.raises(CheckpointError):
+            ModelPool(OBS, 2).load(tmp_path / "other.pt")
+
+
+class TestMixedReplayBuffer:
+    def test_real_only_until_pool_has_rows(self, device: torch.device) -> None:
+        buf = _mixed(device)
+        _fill_real(buf.real, 10)
+        batch = buf.sample(64)
+        assert batch.observations.shape == (64, 3)
+        assert bool((batch.observations < 100).all())
+
+    @pytest.mark.parametrize("n_envs", [1, 2])
+    def test_mixed_batch_has_real_fraction(self, device: torch.device, n_envs: int) -> None:
+        real = ReplayBuffer(100, OBS, ACT, device=device, n_envs=n_envs)
+        buf = _mixed(device, real=real)
+        _fill_real(real, 10)
+        buf.pool.add(*_model_rows(20))
+        batch = buf.sample(64)
+        assert buf.num_real_samples(64) == 16
+        assert bool((batch.observations[:16] < 100).all())
+        assert bool((batch.observations[16:] >= 1000).all())
+        assert batch.observations.device.type == device.type
+
+    def test_real_timeouts_are_not_terminations(self, device: torch.device) -> None:
+        buf = _mixed(device, ratio=1.0)
+        _fill_real(buf.real, 10, timeout_at=5)
+        batch = buf.sample(256)
+        obs, done = batch.observations[:, 0], batch.dones[:, 0]
+        assert bool((done[obs == 5] == 0).all()) and bool((done[obs == 3] == 1).all())
+
+    def test_composes_n_step_buffer_with_one_step_model_rows(self, device: torch.device) -> None:
+        real = NStepReplayBuffer(100, OBS, ACT, device=device, n_steps=3, gamma=0.9)
+        buf = MixedReplayBuffer(real, ModelPool(OBS, 2, 50, device=device), 0.5, gamma=0.9)
+        _fill_real(real, 20)
+        buf.pool.add(*_model_rows(20))
+        batch = buf.sample(64)
+        assert batch.discounts is not None
+        # model rows are one-step: discount gamma; real rows are the n-step buffer's own
+        torch.testing.assert_close(batch.discounts[32:], torch.full((32, 1), 0.9, device=device))
+        assert bool((batch.discounts[:32] <= 0.9 + 1e-6).all())
+
+    def test_dict_real_buffer_and_pool_concatenate_per_key(self, device: torch.device) -> None:
+        real = DictReplayBuffer(50, DICT_OBS, ACT, device=device)
+        for _ in range(10):
+            o = {"vec": np.zeros((1, 2), np.float32), "img": np.zeros((1, 1, 4, 4), np.uint8)}
+            real.add(o, o, np.zeros((1, 2)), np.zeros(1), np.zeros(1), [{}])
+        pool = ModelPool(DICT_OBS, 2, 10, device=device)
+        o = {"vec": torch.ones(5, 2), "img": torch.full((5, 1, 4, 4), 7, dtype=torch.uint8)}
+        pool.add(o, torch.zeros(5, 2), o, torch.zeros(5), torch.zeros(5))
+        batch = MixedReplayBuffer(real, pool, 0.5).sample(8)
+        assert batch.observations["img"].dtype == torch.uint8
+        assert batch.observations["vec"][:4].abs().sum() == 0
+        assert bool((batch.observations["vec"][4:] == 1).all())
+
+    def test_real_must_be_an_sb3_buffer(self) -> None:
+        with pytest.raises(TypeError, match="ReplayBuffer"):
+            MixedReplayBuffer(object(), ModelPool(OBS, 2))  # type: ignore[arg-type]
+        with pytest.raises(ValueError, match="real_ratio"):
+            _mixed(torch.device("cpu"), ratio=1.5)

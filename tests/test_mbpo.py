@@ -6,11 +6,11 @@ import json
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 from stable_baselines3 import SAC
+from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
@@ -64,15 +64,18 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> MBPO:
 class TestMBPOTraining:
     def test_learns_a_few_hundred_steps(self, trained: MBPO) -> None:
         assert isinstance(trained, SAC)
-        assert isinstance(trained.replay_buffer, MixedReplayBuffer)
+        # the real buffer is the one SAC builds; the model pool sits beside it
+        assert type(trained.replay_buffer) is ReplayBuffer
+        assert isinstance(trained.mixed_buffer, MixedReplayBuffer)
+        assert trained.mixed_buffer.real is trained.replay_buffer
         assert isinstance(trained.dynamics_model, DynamicsModel)
         assert trained.dynamics_model.learn_reward
         assert trained.num_timesteps == 300
         # fits at steps 101 and 201 (model_train_freq=100); the pool retains one epoch
         # (epoch_length / model_train_freq = 1 rollout) of 64 branches x 2 steps
         assert trained._num_model_fits == 2
-        assert trained.replay_buffer.model_buffer_size == 2 * 64
-        assert trained.replay_buffer.model_size() == 2 * 64
+        assert trained.model_pool.capacity == 2 * 64
+        assert trained.model_pool.size() == 2 * 64
         logged = trained.logger.name_to_value
         for key in (
             "model/holdout_nll",
@@ -89,10 +92,10 @@ class TestMBPOTraining:
     def test_model_fit_on_env_units_and_pool_in_buffer_scale(self, trained: MBPO) -> None:
         # Pendulum's torque is in [-2, 2]: the model's action inputs must be in those units,
         # the pool's actions in SB3's [-1, 1] scale.
-        pool = trained.replay_buffer.model_pool()
+        pool = trained.model_pool.rows()
         assert pool["actions"].abs().max() <= 1.0
         assert pool["actions"].abs().max() > 0.5
-        _, act, _, _, _ = trained.replay_buffer.real_transitions()
+        _, act, _, _, _ = trained.real_transitions()
         assert np.abs(act).max() <= 1.0
         # input normaliser statistics of the action column match env units (std of U(-2, 2))
         action_std = float(trained.dynamics_model.input_std[-1])
@@ -100,10 +103,10 @@ class TestMBPOTraining:
         assert torch.isfinite(pool["next_observations"]).all()
 
     def test_mixed_batch_real_fraction(self, trained: MBPO) -> None:
-        trained.replay_buffer.real_ratio = 0.25
-        assert trained.replay_buffer.num_real_samples(256) == 64
-        assert trained.replay_buffer.sample(256).observations.shape == (256, 3)
-        trained.replay_buffer.real_ratio = trained.real_ratio
+        mixed = MixedReplayBuffer(trained.replay_buffer, trained.model_pool, real_ratio=0.25)
+        assert mixed.num_real_samples(256) == 64
+        assert mixed.sample(256).observations.shape == (256, 3)
+        assert trained.mixed_buffer.num_real_samples(256) == round(0.05 * 256)
 
     def test_sb3_api_keeps_working(self, tmp_path: Path) -> None:
         calls = {"n": 0}
@@ -118,7 +121,7 @@ class TestMBPOTraining:
         model.learn(220, callback=Count(), progress_bar=True)
         assert calls["n"] == 110  # one callback step per vec step
         assert model._env_id == "Pendulum-v1"
-        assert model.replay_buffer.model_size() > 0
+        assert model.model_pool.size() > 0
         mean, _ = evaluate_policy(model, env, n_eval_episodes=2)
         assert np.isfinite(mean)
         action, _ = model.predict(env.reset(), deterministic=True)
@@ -133,13 +136,13 @@ class TestBranches:
             "MlpPolicy", "Pendulum-v1", **tiny(termination_fn=rec, model_train_freq=10_000)
         )
         model.learn(150)  # one fit and one rollout, at step 101
-        pool = model.replay_buffer.model_pool()
+        pool = model.model_pool.rows()
         done = pool["dones"].bool()
         assert torch.equal(done, pool["next_observations"][:, 0] < 0)
         assert bool((pool["timeouts"] == 0).all())
         assert 0 < int(done[:64].sum()) < 64
         # step 2 continues only the branches that did not terminate at step 1
-        assert model.replay_buffer.model_size() == 64 + (64 - int(done[:64].sum()))
+        assert model.model_pool.size() == 64 + (64 - int(done[:64].sum()))
         torch.testing.assert_close(
             pool["observations"][64:], pool["next_observations"][:64][~done[:64]]
         )
@@ -147,8 +150,8 @@ class TestBranches:
         called_actions = torch.cat([c[1] for c in rec.calls])
         torch.testing.assert_close(called_actions / 2.0, pool["actions"])
         # sampled model batch: dones = termination, timeouts 0
-        batch = model.replay_buffer.sample(128)
-        n_real = model.replay_buffer.num_real_samples(128)
+        batch = model.mixed_buffer.sample(128)
+        n_real = model.mixed_buffer.num_real_samples(128)
         model_part = batch.dones[n_real:, 0].bool()
         assert torch.equal(model_part, batch.next_observations[n_real:, 0] < 0)
 
@@ -173,14 +176,16 @@ class TestBranches:
             lengths.append(model.rollout_length)
         assert lengths == [1, 1, 1, 3, 5, 5]
         # retain 1 epoch = 2 rollouts of 64 branches x length
-        assert model._model_pool_capacity(3) == 2 * 64 * 3
+        assert model._model_pool_capacity(3, num_real=1000) == 2 * 64 * 3
+        # small-data rule: at most 20 branches per real transition
+        assert model._model_pool_capacity(3, num_real=2) == 2 * 40 * 3
 
     def test_disagreement_extension_off_by_default_and_cuts_branches(self) -> None:
         assert MBPO("MlpPolicy", "Pendulum-v1", **tiny()).rollout_disagreement_threshold is None
         model = MBPO("MlpPolicy", "Pendulum-v1", **tiny(rollout_disagreement_threshold=0.0))
         model.learn(150)
         # disagreement is positive everywhere, so a zero threshold stores nothing
-        assert model.replay_buffer.model_size() == 0
+        assert model.model_pool.size() == 0
         assert model.logger.name_to_value["model/disagreement_stops"] == 64
 
 
@@ -212,7 +217,7 @@ class TestSaveLoad:
         rb_path = tmp_path / "rb.pkl"
         trained.save_replay_buffer(rb_path)
         loaded.load_replay_buffer(rb_path)
-        assert loaded.replay_buffer.model_size() == trained.replay_buffer.model_size()
+        assert loaded.model_pool.size() == trained.model_pool.size()
         loaded.learn(100, reset_num_timesteps=False)
         assert loaded.num_timesteps == 400 and loaded._num_model_fits == 3
 
@@ -242,27 +247,26 @@ class TestDeterminism:
             assert torch.equal(pa, pb)
         for pa, pb in zip(a.dynamics_model.parameters(), b.dynamics_model.parameters()):
             assert torch.equal(pa, pb)
-        for key, value in a.replay_buffer.model_pool().items():
-            assert torch.equal(value, b.replay_buffer.model_pool()[key]), key
+        for key, value in a.model_pool.rows().items():
+            assert torch.equal(value, b.model_pool.rows()[key]), key  # type: ignore[arg-type]
 
 
 class TestBadInput:
-    def test_discrete_actions_fail_early(self) -> None:
-        with pytest.raises(ValueError, match="continuous Box action space"):
+    def test_discrete_actions_fail_early_as_sac(self) -> None:
+        # the exception type SAC raises (SB3's own tests expect it)
+        with pytest.raises(AssertionError):
+            SAC("MlpPolicy", "CartPole-v1")
+        with pytest.raises(AssertionError):
             MBPO("MlpPolicy", "CartPole-v1")
 
-    def test_raw_dict_obs_fail_early_naming_make_env(self) -> None:
-        import gymnasium_robotics
-
-        gym.register_envs(gymnasium_robotics)
-        env = gym.make("FetchReachDense-v4")
-        with pytest.raises(ValueError, match="make_env"):
-            MBPO("MultiInputPolicy", env)
-        env.close()
-
-    def test_missing_termination_names_the_argument(self) -> None:
-        with pytest.raises(ValueError, match="termination_fn"):
-            MBPO("MlpPolicy", "MountainCarContinuous-v0", **tiny())
+    def test_missing_termination_warns_naming_the_argument(
+        self, caplog: pytest.LogCaptureFixture
+    ) -> None:
+        with caplog.at_level("WARNING", logger="sb3_mbrl.mbpo"):
+            model = MBPO("MlpPolicy", "MountainCarContinuous-v0", **tiny())
+        assert model.termination_model is not None
+        notes = [r for r in caplog.records if "termination_fn=" in r.getMessage()]
+        assert len(notes) == 1 and "extension" in notes[0].getMessage()
 
     def test_bad_schedule(self) -> None:
         with pytest.raises(ValueError, match="rollout_schedule"):
@@ -300,9 +304,9 @@ def test_vec_normalize_env_runs() -> None:
     env = VecNormalize(make_vec_env("Pendulum-v1", n_envs=1, seed=0))
     model = MBPO("MlpPolicy", env, **tiny())
     model.learn(150)
-    pool = model.replay_buffer.model_pool()
+    pool = model.model_pool.rows()
     # branch starts are raw (unnormalised) real observations, like SB3's buffers
-    assert model.replay_buffer.model_size() == 128
-    obs, *_ = model.replay_buffer.real_transitions()
+    assert model.model_pool.size() == 128
+    obs, *_ = model.real_transitions()
     starts = pool["observations"][:64].numpy()
     assert all(bool((np.abs(obs - s).sum(1) < 1e-5).any()) for s in starts)

@@ -33,6 +33,7 @@ if __name__ == "__main__":
         real_ratio=0.05,  # 5% real data in every SAC minibatch, 95% model data
         gradient_steps=10,  # SAC updates per env step
         learning_starts=500,
+        small_data_scaling=False,  # the paper's settings from the first fit (500 real steps)
         target_entropy=-0.05,  # SAC's entropy target (SB3's "auto" would be -1)
         policy_kwargs=dict(net_arch=[64, 64]),  # the recorded benchmark's nets
         ensemble_kwargs=dict(hidden_sizes=(200, 200, 200), trainer_kwargs=dict(max_epochs=50)),

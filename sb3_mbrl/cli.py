@@ -207,7 +207,8 @@ def make_agent(args: argparse.Namespace, env: Any, tensorboard_log: str | None =
         ensemble["trainer_kwargs"] = dict(max_epochs=args.model_max_epochs)
     if ensemble:
         kwargs["ensemble_kwargs"] = ensemble
-    return MBPO("MlpPolicy", env, **kwargs)
+    # the configured (paper) settings from the first fit on, not MBPO's small-data rule
+    return MBPO("MlpPolicy", env, small_data_scaling=False, **kwargs)
 
 
 def cli_main(argv: Sequence[str] | None = None) -> int:

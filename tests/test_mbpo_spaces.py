@@ -209,7 +209,9 @@ class TestComposedBuffer:
 class TestDictObservations:
     def test_goal_env_with_her(self, tmp_path: Path) -> None:
         env = BitFlippingEnv(n_bits=4, continuous=True, max_steps=8)
-        model = MBPO("MultiInputPolicy", env, replay_buffer_class=HerReplayBuffer, **tiny())
+        model = MBPO(
+            "MultiInputPolicy", env, replay_buffer_class=HerReplayBuffer, **tiny(buffer_size=1000)
+        )
         assert type(model.replay_buffer) is HerReplayBuffer
         assert model.obs_keys == ["observation", "achieved_goal", "desired_goal"]
         # the model predicts observation + achieved_goal, not the desired goal
@@ -248,7 +250,9 @@ class TestDictObservations:
         assert loaded._num_model_fits == model._num_model_fits + 1
 
     def test_dict_with_image_and_discrete_entries_carries_them(self) -> None:
-        model = MBPO("MultiInputPolicy", ImageDictEnv(), **tiny(policy_kwargs=SMALL_CNN))
+        model = MBPO(
+            "MultiInputPolicy", ImageDictEnv(), **tiny(policy_kwargs=SMALL_CNN, buffer_size=500)
+        )
         assert type(model.replay_buffer) is DictReplayBuffer
         assert model.dynamics_model.obs_dim == 2  # only "vec" is modelled
         model.learn(150)
@@ -258,7 +262,9 @@ class TestDictObservations:
         assert rows["observations"]["img"].dtype == torch.uint8  # type: ignore[index]
 
     def test_key_order_mismatch_refused_on_load(self, tmp_path: Path) -> None:
-        model = MBPO("MultiInputPolicy", ImageDictEnv(), **tiny(policy_kwargs=SMALL_CNN))
+        model = MBPO(
+            "MultiInputPolicy", ImageDictEnv(), **tiny(policy_kwargs=SMALL_CNN, buffer_size=500)
+        )
         model.obs_keys = ["img", "vec", "discrete"]  # as if saved from another layout
         model.save(tmp_path / "m.zip")
         with pytest.raises(ValueError, match="key order"):

@@ -372,6 +372,7 @@ class MBPO(SAC):
         self.dynamics_model_class = dynamics_model_class
         self.small_data_scaling = bool(small_data_scaling)
         self.obs_keys: list[str] | None = None
+        self._goal_reward: bool | None = None
         self._env_id: str | None = None
         self._last_model_train_step: int | None = None
         self._num_model_fits = 0
@@ -450,9 +451,10 @@ class MBPO(SAC):
                 "held at their start-state values through each model branch.",
                 carried,
             )
-        self._goal_reward = bool(
-            layout.is_goal and self.env is not None and _has_compute_reward(self.env)
-        )
+        if self._goal_reward is None:  # decided once, then saved (a loaded model has no env)
+            self._goal_reward = bool(
+                layout.is_goal and self.env is not None and _has_compute_reward(self.env)
+            )
         self._task, self._termination, self.termination_model = self._resolve_termination()
         self.dynamics_model = self._make_dynamics_model()
         seed = 0 if self.seed is None else int(self.seed)

@@ -249,6 +249,14 @@ class TestDictObservations:
         loaded.learn(100, reset_num_timesteps=False)
         assert loaded._num_model_fits == model._num_model_fits + 1
 
+    def test_goal_env_loads_without_env(self, tmp_path: Path) -> None:
+        env = BitFlippingEnv(n_bits=4, continuous=True)
+        MBPO("MultiInputPolicy", env, **tiny(buffer_size=100)).save(tmp_path / "goal.zip")
+        # predict-only load: the model is rebuilt as saved (env rewards, no reward head)
+        bare = MBPO.load(tmp_path / "goal.zip")
+        assert not bare.dynamics_model.learn_reward
+        assert bare.predict(env.reset()[0], deterministic=True)[0].shape == (4,)
+
     def test_dict_with_image_and_discrete_entries_carries_them(self) -> None:
         model = MBPO(
             "MultiInputPolicy", ImageDictEnv(), **tiny(policy_kwargs=SMALL_CNN, buffer_size=500)

@@ -47,6 +47,7 @@ if __name__ == "__main__":
             rollout_batch_size=args.rollout_batch_size,
             model_train_freq=args.chunk,
             ensemble_kwargs=dict(hidden_sizes=(200, 200, 200), trainer_kwargs=dict(max_epochs=50)),
+            small_data_scaling=False,  # time the configured sizes, as recorded
             **common,
         ),
         "sac": SAC("MlpPolicy", make_env(args.env, seed=args.seed), **common),

@@ -15,7 +15,7 @@ from stable_baselines3 import SAC, HerReplayBuffer
 from stable_baselines3.common.buffers import DictReplayBuffer, NStepReplayBuffer, ReplayBuffer
 from stable_baselines3.common.envs import BitFlippingEnv
 
-from sb3_mbrl import MBPO
+from sb3_mbrl import MBPO, MixedReplayBuffer
 from torchrl_mbrl.models import DynamicsModel
 
 
@@ -185,6 +185,17 @@ class TestComposedBuffer:
         assert type(model.replay_buffer) is cls
         if cls is NStepReplayBuffer:
             assert model.replay_buffer.n_steps == 4 and model.replay_buffer.gamma == 0.95
+
+    def test_old_mixed_buffer_class_argument_is_deprecated(self) -> None:
+        with pytest.warns(DeprecationWarning, match="MixedReplayBuffer"):
+            model = MBPO(
+                "MlpPolicy",
+                "Pendulum-v1",
+                replay_buffer_class=MixedReplayBuffer,  # type: ignore[arg-type]
+                replay_buffer_kwargs={"real_ratio": 0.2},
+                **tiny(),
+            )
+        assert type(model.replay_buffer) is ReplayBuffer and model.real_ratio == 0.2
 
     def test_non_finite_branch_rows_are_cut_and_logged(self) -> None:
         class NaNModel(DynamicsModel):

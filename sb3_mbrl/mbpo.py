@@ -1081,10 +1081,18 @@ class MBPO(SAC):
         optimisers warm-start this MBPO agent (the dynamics model keeps its initial weights).
         """
         params = load_path_or_dict
+        saved_ints: dict[str, th.Tensor] = {}
         if not isinstance(params, Mapping):
             from stable_baselines3.common.save_util import load_from_zip_file
 
-            _, params, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)
+            _, params, variables = load_from_zip_file(
+                load_path_or_dict, device=device, load_data=False
+            )
+            # the zip's integer model state (elite indices), saved as torch variables
+            prefix = "dynamics_model."
+            saved_ints = {
+                k[len(prefix):]: v for k, v in (variables or {}).items() if k.startswith(prefix)
+            }
         if exact_match and "dynamics_model" not in params:
             raise _NotAnMBPOFileError(
                 "these parameters have no 'dynamics_model': they were probably saved by plain "
@@ -1094,10 +1102,11 @@ class MBPO(SAC):
         params = dict(params)
         model = self.__dict__.get("dynamics_model")
         if model is not None and isinstance(params.get("dynamics_model"), Mapping):
-            # get_parameters() leaves out the integer elite indices: keep the current ones
-            # (load() then restores the saved ones from the torch variables)
+            # get_parameters() leaves out the integer elite indices: a zip's come from its
+            # torch variables; a dict without them keeps the current ones (load() restores
+            # the saved ones from the torch variables)
             current = {k: v for k, v in model.state_dict().items() if not v.is_floating_point()}
-            params["dynamics_model"] = {**current, **params["dynamics_model"]}
+            params["dynamics_model"] = {**current, **saved_ints, **params["dynamics_model"]}
         super().set_parameters(params, exact_match=exact_match, device=device)
 
     # --- atomic save, checked load, safe dynamics-model files --------------------------------
@@ -1450,6 +1459,17 @@ def _read_zip_dynamics(path: pathlib.Path) -> dict[str, Any]:
                         state[key] = th.load(
                             io.BytesIO(f.read()), map_location="cpu", weights_only=True
                         )
+            if "state_dict" in state and "pytorch_variables.pth" in names:
+                # the integer state (elite indices) is kept out of get_parameters() and saved
+                # among SB3's torch variables as "dynamics_model.<key>"
+                with archive.open("pytorch_variables.pth") as f:
+                    variables = th.load(
+                        io.BytesIO(f.read()), map_location="cpu", weights_only=True
+                    )
+                prefix = "dynamics_model."
+                state["state_dict"].update(
+                    {k[len(prefix):]: v for k, v in variables.items() if k.startswith(prefix)}
+                )
     except pickle.UnpicklingError as err:
         raise CheckpointError(
             f"{str(path)!r} holds objects that safe loading refuses (it may run code) in its "

@@ -11,7 +11,8 @@ from torchrl_mbrl import cli
 from torchrl_mbrl.pets import DEFAULT_ENV, PRESETS, _parser, cli_main
 
 TINY_FLAGS = [
-    "--horizon", "4", "--iters", "2", "--candidates", "12", "--top-candidates", "3", "--particles", "2",
+    "--horizon", "4", "--iters", "2", "--candidates", "12", "--top-candidates", "3",
+    "--particles", "2",
     "--ensemble-size", "2", "--hidden", "16", "--max-epochs", "3", "--no-progress",
     "--threads", "0",  # keep the test process's thread setting
 ]

@@ -14,28 +14,10 @@ from gymnasium import spaces
 from stable_baselines3 import SAC, HerReplayBuffer
 from stable_baselines3.common.buffers import DictReplayBuffer, NStepReplayBuffer, ReplayBuffer
 from stable_baselines3.common.envs import BitFlippingEnv
+from test_mbpo import tiny
 
 from sb3_mbrl import MBPO, MixedReplayBuffer
 from torchrl_mbrl.models import DynamicsModel
-
-
-def tiny(**overrides: Any) -> dict[str, Any]:
-    kwargs: dict[str, Any] = dict(
-        rollout_schedule=2,
-        rollout_batch_size=64,
-        model_train_freq=100,
-        epoch_length=100,
-        num_members=3,
-        num_elites=2,
-        gradient_steps=1,
-        learning_starts=100,
-        batch_size=32,
-        ensemble_kwargs=dict(hidden_sizes=(16, 16), trainer_kwargs=dict(max_epochs=3, min_steps=0)),
-        policy_kwargs=dict(net_arch=[16, 16]),
-        seed=0,
-    )
-    kwargs.update(overrides)
-    return kwargs
 
 
 class MatrixActionEnv(gym.Env):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import torch
+from test_mbpo import tiny
 
 from sb3_mbrl import MBPO
 from torchrl_mbrl.envs import get_task, make_env
@@ -12,23 +13,8 @@ from torchrl_mbrl.models import TerminationModel
 
 
 def _tiny(**overrides: object) -> dict:
-    kwargs: dict = dict(
-        rollout_schedule=1,
-        rollout_batch_size=64,
-        model_train_freq=100,
-        epoch_length=100,
-        num_members=3,
-        num_elites=2,
-        gradient_steps=1,
-        learning_starts=100,
-        batch_size=32,
-        ensemble_kwargs=dict(hidden_sizes=(16, 16), trainer_kwargs=dict(max_epochs=3, min_steps=0)),
-        policy_kwargs=dict(net_arch=[16, 16]),
-        termination_kwargs=dict(steps=50),
-        seed=0,
-    )
-    kwargs.update(overrides)
-    return kwargs
+    """test_mbpo's tiny settings with length-1 branches and a quick termination fit."""
+    return tiny(**{"rollout_schedule": 1, "termination_kwargs": dict(steps=50), **overrides})
 
 
 def _hopper_random_transitions(steps: int, seed: int) -> tuple[np.ndarray, ...]:

@@ -228,6 +228,7 @@ class ModelEnv(ModelBasedEnvBase):
             propagation=self.propagation if propagation is None else propagation,
             generator=self._gen,
             dtype=dtype,
+            allow_nonfinite=True,  # the planner ranks such rows last; _step refuses them
         )
         next_obs, reward, terminated = self._task_step(obs, action, next_obs, done)
         return next_obs, reward, terminated, member
@@ -270,6 +271,10 @@ class ModelEnv(ModelBasedEnvBase):
         # The task's reward/termination; rows already done are absorbing (obs kept, reward 0).
         reward = self.task.reward(obs, action, next_obs)
         terminated = self.task.termination(obs, action, next_obs)
+        # A non-finite model output must not score as a clean termination (tasks flag such
+        # states terminal, and a reward of obs/action alone would stay finite): its reward is
+        # NaN, so the planner ranks the candidate last and _step refuses it.
+        reward = torch.where(torch.isfinite(next_obs).all(-1), reward, float("nan"))
         if done is not None:
             done = done.to(torch.bool)
             next_obs = torch.where(done.unsqueeze(-1), obs, next_obs)

@@ -113,13 +113,11 @@ class Task:
         """
         obs, action, next_obs, batch = self._prepare(obs, action, next_obs)
         out = self.reward_fn(obs, action, next_obs)
-        if not isinstance(out, torch.Tensor) or out.shape != batch:
-            shape = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
-            raise ValueError(
-                f"{self.env_id}: reward_fn returned {shape} for inputs with batch shape "
-                f"{tuple(batch)}; it must return one reward per transition (shape [...], "
-                "e.g. reduce the last dim with .sum(-1) or drop a trailing [..., 1])."
-            )
+        self._check_output(
+            "reward_fn", out, batch,
+            "one reward per transition (shape [...], e.g. reduce the last dim with .sum(-1) or "
+            "drop a trailing [..., 1])",
+        )
         return out
 
     def termination(self, obs: Any, action: Any, next_obs: Any) -> torch.Tensor:
@@ -134,13 +132,16 @@ class Task:
         if self.termination_fn is None:
             return diverged
         out = self.termination_fn(obs, action, next_obs)
+        self._check_output("termination_fn", out, batch, "one flag per transition (shape [...])")
+        return out.to(torch.bool) | diverged
+
+    def _check_output(self, name: str, out: Any, batch: torch.Size, expected: str) -> None:
         if not isinstance(out, torch.Tensor) or out.shape != batch:
             shape = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
             raise ValueError(
-                f"{self.env_id}: termination_fn returned {shape} for inputs with batch shape "
-                f"{tuple(batch)}; it must return one flag per transition (shape [...])."
+                f"{self.env_id}: {name} returned {shape} for inputs with batch shape "
+                f"{tuple(batch)}; it must return {expected}."
             )
-        return out.to(torch.bool) | diverged
 
     # --- model-input preprocessing -----------------------------------------------------
     @property

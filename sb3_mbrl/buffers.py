@@ -29,7 +29,7 @@ def _obs_map(fn: Any, *obs: Any) -> Any:
     return fn(*obs)
 
 
-def _take(obs: Any, idx: th.Tensor | np.ndarray) -> Any:
+def _take(obs: Any, idx: th.Tensor | np.ndarray | int | list[int]) -> Any:
     """Rows ``idx`` of a tensor/array observation or of each key of a dict observation."""
     if isinstance(obs, dict):
         return {k: v[idx] for k, v in obs.items()}

@@ -894,7 +894,7 @@ class MBPO(SAC):
         live = (
             next_obs
             if not terminal
-            else _rows(next_obs, [i for i in range(len(dones)) if i not in terminal])
+            else _take(next_obs, [i for i in range(len(dones)) if i not in terminal])
         )
         if (  # one vectorised check; the per-env loop below only runs to name the culprit
             is_finite(obs)
@@ -908,14 +908,14 @@ class MBPO(SAC):
         name = self._env_id or "env"
         for i in range(len(dones)):
             fields: dict[str, Any] = {
-                "obs": _rows(obs, i),
+                "obs": _take(obs, i),
                 "action": buffer_action[i],
                 "reward": reward_[i],
             }
             if i in terminal:
                 fields["next_obs (infos['terminal_observation'])"] = terminal[i]
             else:
-                fields["next_obs"] = _rows(next_obs, i)
+                fields["next_obs"] = _take(next_obs, i)
             if not check_transition(
                 env_id=name if len(dones) == 1 else f"{name} (env {i} of {len(dones)})",
                 step=self.num_timesteps,
@@ -1501,13 +1501,6 @@ def _has_compute_reward(env: VecEnv) -> bool:
         return bool(env.has_attr("compute_reward"))
     except (AttributeError, IndexError):
         return False
-
-
-def _rows(x: np.ndarray | dict[str, np.ndarray], index: int | list[int]) -> Any:
-    """Rows ``index`` of a VecEnv batch (each entry of a Dict observation)."""
-    if isinstance(x, dict):
-        return {key: value[index] for key, value in x.items()}
-    return x[index]
 
 
 def _env_id(env: VecEnv) -> str | None:

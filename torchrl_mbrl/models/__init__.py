@@ -1,5 +1,6 @@
 """Learned world models: probabilistic deep ensembles, their training, dynamics and metrics."""
 
+from torchrl_mbrl.models.config import EnsembleConfig
 from torchrl_mbrl.models.dynamics import PROPAGATIONS, DynamicsModel, DynamicsPrediction
 from torchrl_mbrl.models.ensemble import EnsembleLinear, EnsemblePrediction, GaussianEnsemble
 from torchrl_mbrl.models.metrics import (
@@ -17,6 +18,7 @@ __all__ = [
     "PROPAGATIONS",
     "DynamicsModel",
     "DynamicsPrediction",
+    "EnsembleConfig",
     "EnsembleLinear",
     "EnsemblePrediction",
     "EnsembleTrainer",

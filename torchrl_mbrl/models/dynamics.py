@@ -25,6 +25,7 @@ from torch import Tensor, nn
 
 from torchrl_mbrl.checks import NonFiniteError
 from torchrl_mbrl.io import load_checkpoint, save_checkpoint
+from torchrl_mbrl.models.config import EnsembleConfig
 from torchrl_mbrl.models.ensemble import GaussianEnsemble
 from torchrl_mbrl.models.training import EnsembleTrainer, FitReport, check_finite
 
@@ -83,6 +84,8 @@ class _DynamicsStep(nn.Module):
             return next_obs, member
         return next_obs, reward.unsqueeze(-1), member
 
+_ENSEMBLE = EnsembleConfig()  # the defaults of num_members / num_elites / hidden_sizes
+
 
 class DynamicsModel(nn.Module):
     """Probabilistic ensemble model of ``p(next_obs, [reward] | obs, action)``.
@@ -96,7 +99,7 @@ class DynamicsModel(nn.Module):
         action_dim (int): action size ``a`` (actions in the env's own units).
 
     Keyword Args:
-        num_members (int): ensemble size (default 7).
+        num_members (int): ensemble size (default 7, :class:`EnsembleConfig`'s).
         num_elites (int): members used for prediction and sampling (default 5).
         hidden_sizes (Sequence[int]): hidden widths (default ``(200,) * 4``).
         learn_reward (bool): also model the reward as an extra output (default False).
@@ -131,9 +134,9 @@ class DynamicsModel(nn.Module):
         obs_dim: int,
         action_dim: int,
         *,
-        num_members: int = 7,
-        num_elites: int = 5,
-        hidden_sizes: Sequence[int] = (200, 200, 200, 200),
+        num_members: int = _ENSEMBLE.num_members,
+        num_elites: int = _ENSEMBLE.num_elites,
+        hidden_sizes: Sequence[int] = _ENSEMBLE.hidden_sizes,
         learn_reward: bool = False,
         task: Task | None = None,
         device: torch.device | str | None = None,

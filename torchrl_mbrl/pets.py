@@ -1,23 +1,22 @@
-"""The PETS loop (collect -> fit the ensemble -> plan each step -> retrain) and its CLI.
+"""The PETS loop (collect -> fit the ensemble -> plan each step -> retrain), its config and CLI.
 
 PETS (Chua et al., 2018) = a probabilistic ensemble (:class:`~torchrl_mbrl.models.DynamicsModel`)
 + trajectory sampling (:class:`~torchrl_mbrl.envs.ModelEnv`) + CEM
 (:class:`~torchrl_mbrl.planners.PETSPlanner`) + receding-horizon control. The reward and
 termination are the task's known functions (:func:`~torchrl_mbrl.envs.get_task`); the
-ensemble learns only the dynamics.
+ensemble learns only the dynamics. :class:`PETSConfig` holds every setting of a run.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
+import dataclasses
 import math
 import os
 import time
 import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar, Literal
 
 import gymnasium as gym
 import numpy as np
@@ -28,49 +27,140 @@ from torchrl.envs import EnvBase, GymWrapper, default_info_dict_reader
 from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
-from torchrl_mbrl.checks import OnNonFinite, check_transition
+from torchrl_mbrl.checks import check_transition
+from torchrl_mbrl.config import Config, option, spawn_seeds
 from torchrl_mbrl.envs import Task, get_task, make_env
 from torchrl_mbrl.envs.model_env import ModelEnv
-from torchrl_mbrl.experiment import RunLogger
-from torchrl_mbrl.io import atomic_write, load_checkpoint, save_checkpoint
+from torchrl_mbrl.experiment import RunDirMixin, train_cli
+from torchrl_mbrl.io import load_checkpoint, save_checkpoint
 from torchrl_mbrl.models import DynamicsModel
-from torchrl_mbrl.planners import PETSPlanner
+from torchrl_mbrl.models.config import EnsembleConfig
+from torchrl_mbrl.planners import PETSPlanner, PlannerConfig
 
-__all__ = ["DEFAULT_ENV", "PETS", "PRESETS", "cli_main"]
+__all__ = ["DEFAULT_ENV", "PETS", "PETSConfig", "cli_main"]
 
 DEFAULT_ENV = "mbrl/CartPoleSwingUp-v0"
 
-# Settings that learn each task in a few minutes on 2 CPU cores (``mbrl train pets --env ID``
-# picks them up; constructor arguments and CLI flags override). The reference setting of the
-# PETS paper is the constructor default: 7 x 4 x 200 ensemble, 350 candidates, 35 elites,
-# horizon 15, 5 iterations, 20 particles.
-PRESETS: dict[str, dict[str, Any]] = {
-    "mbrl/CartPoleSwingUp-v0": dict(
-        # 3 hidden layers, not 2: measured (2026-12-14, 1 thread, shared 2-core EPYC) success
-        # within 10 planned episodes on seeds 0/1/2 (first at episodes 9/9/8; ~100-107 s CPU per
-        # run), vs seed 0 without success (return 26.1 at episode 10) with (200, 200). A 4x
-        # planning budget (200 candidates, 10 particles) with (200, 200) was no better on seed 0
-        # (10.8 at episode 5) and ~1.7x the CPU time.
-        num_members=5, num_elites=5, hidden_sizes=(200, 200, 200), planning_horizon=15,
-        optim_steps=4, num_candidates=100, top_k=10, num_particles=5, episodes=10,
-        # with a few hundred rows the default early stopping (20 % holdout, patience 10)
-        # stops while the model still improves near upright; measured on seed 0: returns
-        # 26.1 vs 10.7 at episode 10
-        trainer_kwargs=dict(holdout_ratio=0.1, patience=25, max_epochs=600),
-    ),
-    "Pendulum-v1": dict(
-        # horizon 25, not 15: measured (2026-12-14, 1 thread) mean return over episodes 6-10
-        # of -188.6 / -119.6 / -193.2 on seeds 0/1/2 vs -197.8 / -123.2 / -200.6 at 15 (the
-        # swing-ups from near the bottom gain most); 1.7x the model rows per action
-        num_members=5, num_elites=5, hidden_sizes=(200, 200), planning_horizon=25,
-        optim_steps=4, num_candidates=100, top_k=10, num_particles=5, episodes=10,
-    ),
-    "InvertedPendulum-v5": dict(
-        num_members=5, num_elites=5, hidden_sizes=(200, 200), planning_horizon=15,
-        optim_steps=3, num_candidates=100, top_k=10, num_particles=5, episodes=5,
-        initial_steps=100,
-    ),
-}
+#: The random streams of a run, each seeded from ``spawn_seeds(seed, SEED_STREAMS)``.
+SEED_STREAMS = ("env", "model", "model_env", "planner", "random_actions")
+
+
+@dataclasses.dataclass
+class PETSConfig(Config):
+    """Every setting of a PETS run: the planner, the ensemble and the loop.
+
+    The defaults are the PETS paper's reference setting (7 x 4 x 200 ensemble with 5 elites;
+    horizon 15, 5 CEM iterations, 350 candidates, top 35, 20 particles, TS∞), declared once
+    in :class:`~torchrl_mbrl.planners.PlannerConfig` and
+    :class:`~torchrl_mbrl.models.EnsembleConfig`. :attr:`presets` holds, per env id, settings
+    that learn the task in minutes on 2 CPU cores; ``PETS(env_id)`` and ``mbrl train pets
+    --env env_id`` both start from :meth:`for_env` (the preset when there is one). Every
+    field is a flag of ``mbrl train pets`` (``--horizon``, ``--top-candidates``,
+    ``--ensemble-size``, ``--elites``, ``--episodes``, ...).
+
+    Examples:
+        >>> cfg = PETSConfig.for_env("Pendulum-v1")
+        >>> cfg.planner.planning_horizon, cfg.model.hidden_sizes, cfg.episodes
+        (25, (200, 200), 10)
+        >>> PETSConfig().planner.num_candidates  # no preset: the paper's setting
+        350
+        >>> cfg.replace(top_k=5, episodes=3).flat()["top_k"]
+        5
+    """
+
+    planner: PlannerConfig = option(default_factory=PlannerConfig, help="planner")
+    model: EnsembleConfig = option(default_factory=EnsembleConfig, help="ensemble")
+    episodes: int = option(
+        10, help="planned episodes of a run (after the random ones): learn()'s budget"
+    )
+    initial_episodes: int = option(1, help="random-action episodes before the first fit")
+    initial_steps: int = option(
+        0, help="keep running random episodes until there are this many transitions"
+    )
+    retrain_every: int = option(1, help="planned episodes between retrains")
+    retrain_every_steps: int | None = option(
+        None, help="also retrain every that many transitions, mid-episode included"
+    )
+    max_episode_steps: int | None = option(
+        None, help="cap on episode length (None: the env's time limit)"
+    )
+    checkpoint_every: int = option(
+        1, help="with a run directory, checkpoint every that many episodes (0: only at the "
+                "end of learn)",
+    )
+    on_nonfinite: Literal["raise", "drop"] = option(
+        "raise", help="a real transition with NaN/inf: stop with an error, or drop it"
+    )
+    progress: bool = option(True, help="show a progress bar over env steps")
+
+    algo: ClassVar[str] = "pets"
+    # Settings that learn each task in a few minutes on 2 CPU cores, each with the
+    # measurement behind it.
+    presets: ClassVar[dict[str, dict[str, Any]]] = {
+        "mbrl/CartPoleSwingUp-v0": dict(
+            # 3 hidden layers, not 2: measured (2026-12-14, 1 thread, shared 2-core EPYC)
+            # success within 10 planned episodes on seeds 0/1/2 (first at episodes 9/9/8;
+            # ~100-107 s CPU per run), vs seed 0 without success (return 26.1 at episode 10)
+            # with (200, 200). A 4x planning budget (200 candidates, 10 particles) with
+            # (200, 200) was no better on seed 0 (10.8 at episode 5) and ~1.7x the CPU time.
+            num_members=5, num_elites=5, hidden_sizes=(200, 200, 200), planning_horizon=15,
+            optim_steps=4, num_candidates=100, top_k=10, num_particles=5, episodes=10,
+            # with a few hundred rows the default early stopping (20 % holdout, patience 10)
+            # stops while the model still improves near upright; measured on seed 0:
+            # returns 26.1 vs 10.7 at episode 10
+            holdout_ratio=0.1, patience=25, max_epochs=600,
+        ),
+        "Pendulum-v1": dict(
+            # horizon 25, not 15: measured (2026-12-14, 1 thread) mean return over episodes
+            # 6-10 of -188.6 / -119.6 / -193.2 on seeds 0/1/2 vs -197.8 / -123.2 / -200.6
+            # at 15 (the swing-ups from near the bottom gain most); 1.7x the model rows per
+            # action
+            num_members=5, num_elites=5, hidden_sizes=(200, 200), planning_horizon=25,
+            optim_steps=4, num_candidates=100, top_k=10, num_particles=5, episodes=10,
+        ),
+        "InvertedPendulum-v5": dict(
+            # measured (examples/benchmarks/results/pets_returns.md, 2026-12-14, seed 0):
+            # planned returns 79, 61, 74, 69, 66 -- far above random (~5), short of 1000 (a
+            # planning limit of the constant alive reward, see there); 100 random steps
+            num_members=5, num_elites=5, hidden_sizes=(200, 200), planning_horizon=15,
+            optim_steps=3, num_candidates=100, top_k=10, num_particles=5, episodes=5,
+            initial_steps=100,
+        ),
+        "Reacher-v5": dict(
+            # the setting of examples/pets_reacher.py before issue 12 (50-step episodes, two
+            # random ones); no recorded measurement of its returns yet
+            num_members=5, num_elites=5, hidden_sizes=(200, 200), planning_horizon=10,
+            optim_steps=4, num_candidates=150, top_k=15, num_particles=5, initial_episodes=2,
+            episodes=8,
+        ),
+        "FetchReachDense-v4": dict(
+            # the setting of examples/pets_fetch_reach.py before issue 12 (50-step episodes,
+            # two random ones); no recorded measurement of its returns yet
+            num_members=5, num_elites=5, hidden_sizes=(200, 200), planning_horizon=10,
+            optim_steps=3, num_candidates=100, top_k=10, num_particles=4, initial_episodes=2,
+            episodes=5,
+        ),
+    }
+
+    def __post_init__(self) -> None:
+        if self.initial_episodes < 1:
+            raise ValueError("initial_episodes must be >= 1 (the model needs data to fit).")
+        if self.retrain_every < 1:
+            raise ValueError(f"retrain_every must be >= 1 episode, got {self.retrain_every}.")
+        if self.retrain_every_steps is not None and self.retrain_every_steps < 1:
+            raise ValueError(
+                f"retrain_every_steps must be >= 1 (or None), got {self.retrain_every_steps}."
+            )
+        if self.checkpoint_every < 0:
+            raise ValueError(
+                f"checkpoint_every must be >= 0 (0: never), got {self.checkpoint_every}."
+            )
+        if self.episodes < 0:
+            raise ValueError(f"episodes must be >= 0, got {self.episodes}.")
+        if self.on_nonfinite not in ("raise", "drop"):
+            raise ValueError(
+                f"on_nonfinite must be 'raise' or 'drop', got {self.on_nonfinite!r}."
+            )
 
 
 def _env_id_of(env: Any) -> str | None:
@@ -110,7 +200,7 @@ class _SuccessReader(default_info_dict_reader):
         return super().__call__(info_dict, tensordict)
 
 
-class PETS:
+class PETS(RunDirMixin):
     """Probabilistic ensembles with trajectory sampling on a real environment.
 
     The loop: ``initial_episodes`` episodes with uniformly random actions, fit the
@@ -118,112 +208,86 @@ class PETS:
     every action with :class:`~torchrl_mbrl.planners.PETSPlanner` in a
     :class:`~torchrl_mbrl.envs.ModelEnv`, executes it, stores the transition and retrains on
     the cadence ``retrain_every`` (episodes) / ``retrain_every_steps`` (transitions). Each
-    retrain warm-starts from the current weights and logs holdout NLL and calibration.
+    retrain warm-starts from the current weights and optimiser state and logs holdout NLL
+    and calibration.
 
     Args:
         env (str or gymnasium.Env or torchrl EnvBase): an env id (built with
             :func:`~torchrl_mbrl.envs.make_env`), a gymnasium env (wrapped in ``GymWrapper``)
             or a torchrl env over a gymnasium env (one episode at a time, batch size ``()``).
-        seed (int, optional): seeds the env, the model, the planner and the random episodes.
+        config (PETSConfig or dict, optional): the run's settings; default
+            ``PETSConfig.for_env(env_id)`` (the env's preset when it has one, else the PETS
+            paper's setting).
 
     Keyword Args:
-        task (Task, optional): the reward/termination; default ``get_task(env_id)``.
-        num_members, num_elites, hidden_sizes: the ensemble (default 7, ``min(5,
-            num_members)``, ``(200,) * 4``).
-        planning_horizon, optim_steps, num_candidates, top_k, num_particles, propagation,
-            objective, optimizer: the planner (see :class:`~torchrl_mbrl.planners.PETSPlanner`;
-            defaults are the PETS paper's setting).
-        planner_kwargs (dict, optional): any other :class:`PETSPlanner` keyword.
-        initial_episodes (int): random-action episodes before the first fit (default 1).
-        initial_steps (int): keep running random episodes until there are at least this many
-            transitions (default 0).
-        retrain_every (int): retrain after every ``retrain_every`` planned episodes (default 1).
-        retrain_every_steps (int, optional): also retrain every that many transitions,
-            mid-episode included.
-        trainer_kwargs (dict, optional): for :class:`~torchrl_mbrl.models.EnsembleTrainer`
-            (e.g. ``max_epochs``, ``patience``, ``batch_size``).
-        max_episode_steps (int, optional): cap on episode length (default: the env's limit).
-        out_dir (str or Path, optional): run directory for ``progress.csv``/``.json``,
-            ``learning_curve.png``, ``config.json`` and the checkpoint ``model.pt`` (none when
-            ``None``). Every file is written atomically; the directory's writability is
-            checked before every episode, so a dead run dir stops the run within one episode.
-        checkpoint_every (int): with ``out_dir``, save the agent to ``out_dir/model.pt``
-            (:meth:`save`) after every that many episodes, random ones included (default 1;
-            0 never).
-        on_nonfinite (str): what to do with a real transition whose observation, action or
-            reward is NaN/inf: ``"raise"`` (default) stops with a
-            :class:`~torchrl_mbrl.checks.NonFiniteError` naming the env id, the env step
-            (counted from 0 over the run) and the field, before anything learns from it;
-            ``"drop"`` drops it (ending the episode when the next observation is the bad
-            field) and counts it in the episode row's ``nonfinite_dropped``.
-        progress (bool): show a progress bar over env steps.
+        seed (int, optional): the run's seed; the env, the model (weights and trainer), the
+            model env, the planner and the random actions each get their own stream
+            (``spawn_seeds(seed, SEED_STREAMS)``). ``None``: seeded from the OS.
         device: where the model and planner live (CPU default).
+        out_dir (str or Path, optional): run directory: ``config.json`` (the config's dict),
+            ``progress.csv``/``.json``, ``learning_curve.png``, ``summary.json`` and the
+            checkpoint ``agent.pt``, written atomically after every ``checkpoint_every``
+            episodes (random ones included). Its writability is checked before every episode.
+        task (Task, optional): the reward/termination; default ``get_task(env_id)``.
+        **overrides: flat :class:`PETSConfig` field names applied over ``config``
+            (``top_k=10``, ``num_members=3``, ``episodes=5``, ...); an unknown name raises a
+            ``TypeError`` naming the closest option.
 
     Attributes:
-        model (DynamicsModel), model_env (ModelEnv), planner (PETSPlanner), env (EnvBase),
-        task (Task), rows (list of dict): one per finished episode.
+        config (PETSConfig): the resolved settings. history (list of dict): one row per
+            finished episode (``episode``, ``return``, ``env_steps``, ``wall_time_s``,
+            ``cpu_time_s``, ...). model (DynamicsModel), model_env (ModelEnv), planner
+            (PETSPlanner), env (EnvBase), task (Task), seed, env_id, device.
 
     Examples:
-        >>> agent = PETS("InvertedPendulum-v5", seed=0, num_members=3, hidden_sizes=(32,),
+        >>> agent = PETS("Pendulum-v1", seed=0, num_members=3, hidden_sizes=(32,),
         ...              planning_horizon=5, optim_steps=2, num_candidates=20, top_k=4,
-        ...              num_particles=2, max_episode_steps=20, progress=False,
-        ...              trainer_kwargs={"max_epochs": 5})
-        >>> rows = agent.learn(1)  # one random episode, then one planned
+        ...              num_particles=2, max_episode_steps=20, progress=False, max_epochs=5)
+        >>> rows = agent.learn(1).history  # one random episode, then one planned
         >>> [(r["episode"], r["random"]) for r in rows], "holdout_nll" in rows[1]
         ([(0, True), (1, False)], True)
+        >>> agent.config.planner.top_k, agent.budget_done
+        (4, 1)
     """
+
+    algo_name: ClassVar[str] = "pets"
+    checkpoint_name: ClassVar[str] = "agent.pt"
+    budget_unit: ClassVar[str] = "episodes"
 
     def __init__(
         self,
         env: str | gym.Env | EnvBase,
-        seed: int | None = None,
+        config: PETSConfig | Mapping[str, Any] | None = None,
         *,
-        task: Task | None = None,
-        num_members: int = 7,
-        num_elites: int | None = None,
-        hidden_sizes: Sequence[int] = (200, 200, 200, 200),
-        planning_horizon: int = 15,
-        optim_steps: int = 5,
-        num_candidates: int = 350,
-        top_k: int = 35,
-        num_particles: int = 20,
-        propagation: str = "tsinf",
-        objective: str = "mean",
-        optimizer: str = "cem",
-        planner_kwargs: Mapping[str, Any] | None = None,
-        initial_episodes: int = 1,
-        initial_steps: int = 0,
-        retrain_every: int = 1,
-        retrain_every_steps: int | None = None,
-        trainer_kwargs: Mapping[str, Any] | None = None,
-        max_episode_steps: int | None = None,
-        out_dir: str | os.PathLike[str] | None = None,
-        progress: bool = True,
+        seed: int | None = None,
         device: torch.device | str = "cpu",
-        checkpoint_every: int = 1,
-        on_nonfinite: OnNonFinite = "raise",
+        out_dir: str | os.PathLike[str] | None = None,
+        task: Task | None = None,
+        **overrides: Any,
     ) -> None:
-        if on_nonfinite not in ("raise", "drop"):
-            raise ValueError(f"on_nonfinite must be 'raise' or 'drop', got {on_nonfinite!r}.")
-        if checkpoint_every < 0:
-            raise ValueError(f"checkpoint_every must be >= 0 (0: never), got {checkpoint_every}.")
-        self.on_nonfinite: OnNonFinite = on_nonfinite
-        self.checkpoint_every = int(checkpoint_every)
-        if initial_episodes < 1:
-            raise ValueError("initial_episodes must be >= 1 (the model needs data to fit).")
-        if retrain_every < 1:
-            raise ValueError(f"retrain_every must be >= 1 episode, got {retrain_every}.")
-        if retrain_every_steps is not None and retrain_every_steps < 1:
-            raise ValueError(f"retrain_every_steps must be >= 1, got {retrain_every_steps}.")
-        self.seed = seed
-        self.device = torch.device(device)
+        if isinstance(config, (int, np.integer)) and not isinstance(config, bool):
+            raise TypeError(
+                "PETS(env, seed) is gone: seed is keyword-only now, PETS(env, seed=...); the "
+                "second positional argument is the PETSConfig."
+            )
         self.env_id = env if isinstance(env, str) else _env_id_of(env)
+        if config is None:
+            config = PETSConfig.for_env(self.env_id)
+        elif isinstance(config, Mapping):
+            config = PETSConfig.from_dict(config)
+        elif not isinstance(config, PETSConfig):
+            raise TypeError(f"config must be a PETSConfig or a dict, got {type(config).__name__}.")
+        self.config: PETSConfig = config.replace(**overrides)
+        cfg = self.config
+        self.seed = None if seed is None else int(seed)
+        self.device = torch.device(device)
+        seeds = spawn_seeds(self.seed, SEED_STREAMS)
         if isinstance(env, str):
-            env = GymWrapper(make_env(env, seed=seed), device="cpu")
+            env = GymWrapper(make_env(env, seed=seeds["env"]), device="cpu")
         elif isinstance(env, gym.Env):
             env = GymWrapper(env, device="cpu")
-            if seed is not None:
-                env.set_seed(seed)
+            if seeds["env"] is not None:
+                env.set_seed(seeds["env"])
         elif not isinstance(env, EnvBase):
             raise TypeError(
                 "env must be an env id, a gymnasium.Env or a torchrl EnvBase; got "
@@ -247,79 +311,49 @@ class PETS:
             )
         self._has_success = False
         self._maybe_read_success()
-        self.max_episode_steps = max_episode_steps or self._env_time_limit() or 1000
-        self.initial_episodes = int(initial_episodes)
-        self.initial_steps = int(initial_steps)
-        self.retrain_every = int(retrain_every)
-        self.retrain_every_steps = retrain_every_steps
-        self.progress_bar = progress
-        self.model_kwargs = dict(
-            num_members=num_members,
-            num_elites=min(5, num_members) if num_elites is None else num_elites,
-            hidden_sizes=tuple(hidden_sizes),
-            trainer_kwargs=dict(trainer_kwargs or {}),
-        )
-        seed_or_0 = 0 if seed is None else int(seed)
+        self.max_episode_steps = cfg.max_episode_steps or self._env_time_limit() or 1000
         self.model = DynamicsModel(
-            task.obs_dim, task.action_dim, task=task, device=self.device,
-            seed=None if seed is None else seed_or_0 + 1, **self.model_kwargs,
+            task.obs_dim, task.action_dim, task=task, device=self.device, seed=seeds["model"],
+            **cfg.model.model_kwargs(),
         )
+        planner_kwargs = cfg.planner.planner_kwargs()
         self.model_env = ModelEnv(
             self.model, task, action_low=self.action_low, action_high=self.action_high,
-            propagation=propagation, device=self.device,
-            seed=None if seed is None else seed_or_0 + 2,
+            propagation=cfg.planner.propagation, device=self.device, seed=seeds["model_env"],
         )
-        self.planner_kwargs = dict(
-            planning_horizon=planning_horizon,
-            optim_steps=optim_steps,
-            num_candidates=num_candidates,
-            top_k=top_k,
-            num_particles=num_particles,
-            propagation=propagation,
-            objective=objective,
-            optimizer=optimizer,
-            **dict(planner_kwargs or {}),
-        )
-        self.planner = PETSPlanner(
-            self.model_env, seed=None if seed is None else seed_or_0 + 3, **self.planner_kwargs
-        )
-        self._rng = np.random.default_rng(None if seed is None else seed_or_0 + 4)
+        self.planner = PETSPlanner(self.model_env, seed=seeds["planner"], **planner_kwargs)
+        self._rng = np.random.default_rng(seeds["random_actions"])
         self._obs: list[torch.Tensor] = []
         self._act: list[torch.Tensor] = []
         self._next_obs: list[torch.Tensor] = []
-        self.rows: list[dict[str, Any]] = []
         self.env_steps = 0
         self.episodes_done = 0
         self._planned_episodes = 0
         self._steps_since_fit = 0
         self.fitted = False
+        self._cpu_offset = 0.0  # CPU seconds of the run before this process (resume)
         self._cpu_start = time.process_time()
+        self._wall_offset = 0.0  # wall seconds of the run before this process (resume)
+        self._wall_start = time.perf_counter()
         self.last_fit: dict[str, Any] = {}
-        self.out_dir = Path(out_dir) if out_dir is not None else None
-        self.logger: RunLogger | None = None
-        if self.out_dir is not None:
-            self.logger = RunLogger(
-                self.out_dir, config=self.config(), title=f"PETS on {self.env_id}"
-            )
+        self._open_run_dir(out_dir, cfg.to_dict(), title=f"PETS on {self.env_id}")
 
     # -- configuration ------------------------------------------------------------------------
-    def config(self) -> dict[str, Any]:
-        """The settings of this run (written to ``config.json`` and kept by :meth:`save`)."""
-        return dict(
-            algo="pets",
-            env_id=self.env_id,
-            seed=self.seed,
-            model=self.model_kwargs,
-            planner=self.planner.settings(),
-            initial_episodes=self.initial_episodes,
-            initial_steps=self.initial_steps,
-            retrain_every=self.retrain_every,
-            retrain_every_steps=self.retrain_every_steps,
-            max_episode_steps=self.max_episode_steps,
-            on_nonfinite=self.on_nonfinite,
-            device=str(self.device),
-            torch_threads=torch.get_num_threads(),
-        )
+    @property
+    def on_nonfinite(self) -> str:
+        return self.config.on_nonfinite
+
+    @property
+    def budget_done(self) -> int:
+        """Planned episodes run so far (what ``learn(n)`` and ``episodes`` count)."""
+        return self._planned_episodes
+
+    @property
+    def rows(self) -> list[dict[str, Any]]:
+        """Deprecated alias of :attr:`history`."""
+        warnings.warn("PETS.rows is deprecated; use PETS.history.", DeprecationWarning,
+                      stacklevel=2)
+        return self.history
 
     def _env_time_limit(self) -> int | None:
         inner = getattr(self.env, "_env", None)
@@ -431,8 +465,8 @@ class PETS:
                 bar.update(1)
             if (
                 not random
-                and self.retrain_every_steps is not None
-                and self._steps_since_fit >= self.retrain_every_steps
+                and self.config.retrain_every_steps is not None
+                and self._steps_since_fit >= self.config.retrain_every_steps
             ):
                 fits_mid_episode.append(self.fit_model())
             if bool(td.get(("next", "done")).any()):
@@ -464,15 +498,17 @@ class PETS:
     def in_random_phase(self) -> bool:
         """Whether the next episode is a random-action one (before the first fit)."""
         return (
-            self.episodes_done < self.initial_episodes or self.env_steps < self.initial_steps
+            self.episodes_done < self.config.initial_episodes
+            or self.env_steps < self.config.initial_steps
         ) and not self.fitted
 
-    def learn(self, num_episodes: int) -> list[dict[str, Any]]:
-        """Run ``num_episodes`` planned episodes and return one row per episode run.
+    def learn(self, num_episodes: int | None = None) -> PETS:
+        """Run ``num_episodes`` planned episodes (default: what is left of
+        ``config.episodes``); returns ``self``, the rows are in :attr:`history`.
 
         A fresh agent first runs random-action episodes (``initial_episodes``, more while it
         has fewer than ``initial_steps`` transitions), fits the model, then plans; the random
-        episodes are returned as rows too (``random=True``).
+        episodes are rows too (``random=True``) and do not count against ``num_episodes``.
 
         Each row has ``episode``, ``return``, ``env_steps`` (cumulative), ``length``,
         ``random``, ``success`` (when the env reports ``info["is_success"]``), ``plan_ms``
@@ -480,20 +516,25 @@ class PETS:
         model per action) and, when the model was refit after the episode, the fit's
         ``holdout_nll``, ``holdout_mse``, ``train_nll``, ``calibration_error``,
         ``coverage_50``/``coverage_90`` (standardised target units), ``epochs`` and
-        ``fit_time_s``; ``cpu_time_s`` is the process CPU time so far (all threads) and
-        ``wall_time_s`` the wall time since the run directory was created.
+        ``fit_time_s``; ``cpu_time_s`` is the process CPU time of the run so far (all
+        threads; a resumed run continues the count) and ``wall_time_s`` its wall time.
         """
-        if num_episodes < 1:
+        if num_episodes is None:
+            num_episodes = self.config.episodes - self.budget_done
+            if num_episodes <= 0:
+                return self
+        elif num_episodes < 1:
             raise ValueError(f"num_episodes must be >= 1, got {num_episodes}.")
-        new_rows = []
+        every = self.config.checkpoint_every
         bar = None
-        if self.progress_bar:
+        if self.config.progress:
             bar = tqdm(
                 total=num_episodes * self.max_episode_steps, desc="PETS env steps",
                 unit="step", dynamic_ncols=True,
             )
         try:
             planned = 0
+            saved = True
             while planned < num_episodes:
                 random = self.in_random_phase
                 row = self.run_episode(random=random, bar=None if random else bar)
@@ -501,46 +542,39 @@ class PETS:
                     refit = not self.in_random_phase
                 else:
                     planned += 1
-                    refit = self._planned_episodes % self.retrain_every == 0
+                    refit = self._planned_episodes % self.config.retrain_every == 0
                 if refit and self._steps_since_fit > 0:
                     row.update(self.fit_model())
                     row.pop("elites", None)
-                # process CPU seconds (all threads) since the agent was built: comparable
-                # across runs when the machine is shared, unlike wall time
-                row["cpu_time_s"] = time.process_time() - self._cpu_start
-                self._log(row)
-                new_rows.append(self.rows[-1])
-                if (
-                    self.out_dir is not None
-                    and self.checkpoint_every
-                    and self.episodes_done % self.checkpoint_every == 0
-                ):
-                    self.save(self.checkpoint_path)
+                # process CPU seconds (all threads): comparable across runs when the machine
+                # is shared, unlike wall time
+                row["cpu_time_s"] = self._cpu_offset + time.process_time() - self._cpu_start
+                row["wall_time_s"] = round(
+                    self._wall_offset + time.perf_counter() - self._wall_start, 3
+                )
+                self._log_row(row)
+                saved = bool(every) and self.episodes_done % every == 0
+                if saved:
+                    self.write_checkpoint()
                 if bar is not None:
                     bar.set_postfix(ep=row["episode"], ret=f"{row['return']:.1f}")
+            if not saved:
+                self.write_checkpoint()
         finally:
             if bar is not None:
                 bar.close()
-        return new_rows
-
-    def _log(self, row: dict[str, Any]) -> None:
-        row = {k: v for k, v in row.items() if v is not None}
-        if self.logger is not None:
-            self.logger.log(row)
-            self.rows.append(self.logger.rows[-1])
-            self.logger.plot()
-        else:
-            self.rows.append(row)
+        return self
 
     # -- persistence --------------------------------------------------------------------------
-    @property
-    def checkpoint_path(self) -> Path | None:
-        """``out_dir/model.pt``, written every ``checkpoint_every`` episodes (``None`` without
-        a run directory)."""
-        return None if self.out_dir is None else self.out_dir / "model.pt"
+    def _gym_env(self) -> gym.Env | None:
+        inner = getattr(self.env, "_env", None)  # torchrl's GymWrapper keeps it here
+        return inner if isinstance(inner, gym.Env) else None
 
     def save(self, path: str | os.PathLike[str]) -> Path:
-        """Save the dynamics model, its data, the planner settings, the rows and the config.
+        """Save everything a resumed run needs to be the same run: the config, the model
+        (weights, normalisers, elites, the trainer's Adam state), every random stream (the
+        model's, the trainer's, the model env's, the planner's, the random actions' and the
+        gym env's ``np_random`` and action-space RNGs), the data, the counters and the rows.
 
         The file holds only tensors and plain containers, written atomically (a failing write
         leaves the previous file intact) with :func:`torchrl_mbrl.io.save_checkpoint`.
@@ -548,193 +582,170 @@ class PETS:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         obs, act, next_obs = self.dataset()
-        return save_checkpoint(
-            {
-                "config": self.config(),
-                "planner_kwargs": self.planner_kwargs,
-                "model_state": self.model.state_dict(),
-                "data": {"obs": obs, "action": act, "next_obs": next_obs},
-                "rows": self.rows,
-                "episodes_done": self.episodes_done,
-                "env_steps": self.env_steps,
-                "fitted": self.fitted,
+        model = self.model
+        gym_env = self._gym_env()
+        env_rng = None
+        if gym_env is not None:
+            env_rng = {
+                "np_random": gym_env.unwrapped.np_random.bit_generator.state,
+                "action_space": gym_env.action_space.np_random.bit_generator.state,
+            }
+        state = {
+            "config": self.config.to_dict(),
+            "env_id": self.env_id,
+            "seed": self.seed,
+            "model": {
+                "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+                "optimizer": model.trainer.optimizer.state_dict(),
+                "trainer_rng": model.trainer.generator.get_state(),
             },
-            path,
-            kind="pets",
-        )
+            "device_rngs": {
+                "device": self.device.type,
+                "model": model.generator.get_state(),
+                "model_env": self.model_env.generator.get_state(),
+                "planner": self.planner.generator.get_state(),
+            },
+            "random_actions_rng": self._rng.bit_generator.state,
+            "env_rng": env_rng,
+            "data": {"obs": obs, "action": act, "next_obs": next_obs},
+            "rows": self.history,
+            "counters": {
+                "episodes_done": self.episodes_done,
+                "planned_episodes": self._planned_episodes,
+                "env_steps": self.env_steps,
+                "steps_since_fit": self._steps_since_fit,
+                "fitted": self.fitted,
+                "total_model_rows": self.planner.total_model_rows,
+                "cpu_time_s": self._cpu_offset + time.process_time() - self._cpu_start,
+            },
+        }
+        return save_checkpoint(state, path, kind="pets")
+
+    def _restore(self, state: Mapping[str, Any]) -> None:
+        m = state["model"]
+        self.model.load_state_dict(m["state_dict"])
+        self.model.trainer.optimizer.load_state_dict(m["optimizer"])
+        self.model.trainer.generator.set_state(m["trainer_rng"])
+        rngs = state["device_rngs"]
+        if rngs["device"] == self.device.type:
+            self.model.generator.set_state(rngs["model"])
+            self.model_env.generator.set_state(rngs["model_env"])
+            self.planner.generator.set_state(rngs["planner"])
+        else:
+            warnings.warn(
+                f"the checkpoint's model/planner generators are {rngs['device']} generators; "
+                f"on {self.device.type} they restart from the seed (the run continues, but "
+                "not as the same random stream).", RuntimeWarning, stacklevel=3,
+            )
+        self._rng.bit_generator.state = state["random_actions_rng"]
+        gym_env = self._gym_env()
+        if state.get("env_rng") is not None and gym_env is not None:
+            gym_env.unwrapped.np_random.bit_generator.state = state["env_rng"]["np_random"]
+            gym_env.action_space.np_random.bit_generator.state = state["env_rng"]["action_space"]
+        data = state["data"]
+        self._obs = list(data["obs"])
+        self._act = list(data["action"])
+        self._next_obs = list(data["next_obs"])
+        c = state["counters"]
+        self.episodes_done = int(c["episodes_done"])
+        self._planned_episodes = int(c["planned_episodes"])
+        self.env_steps = int(c["env_steps"])
+        self._steps_since_fit = int(c["steps_since_fit"])
+        self.fitted = bool(c["fitted"])
+        self.planner.total_model_rows = int(c["total_model_rows"])
+        self._cpu_offset = float(c["cpu_time_s"])
+        self._cpu_start = time.process_time()
+        self.history = [dict(r) for r in state["rows"]]
+        last_wall = self.history[-1].get("wall_time_s") if self.history else None
+        self._wall_offset = float(last_wall) if isinstance(last_wall, (int, float)) else 0.0
+        self._wall_start = time.perf_counter()
 
     @classmethod
     def load(
         cls,
         path: str | os.PathLike[str],
         env: str | gym.Env | EnvBase | None = None,
-        **kwargs: Any,
+        *,
+        device: torch.device | str | None = None,
+        out_dir: str | os.PathLike[str] | None = None,
+        task: Task | None = None,
+        **overrides: Any,
     ) -> PETS:
-        """Rebuild an agent from :meth:`save` (``env`` defaults to the saved env id).
+        """Rebuild an agent from :meth:`save` or from a run directory (its ``agent.pt``).
 
-        The loaded agent plans with the saved model and settings and can keep learning.
-        The file is read with ``torch.load(..., weights_only=True)``: it cannot run code.
+        The agent is rebuilt from the saved config dict (:meth:`PETSConfig.from_dict`, with
+        ``overrides`` applied, e.g. ``progress=False`` or a larger ``episodes``) and continues
+        exactly where the checkpoint was written. Loaded from a run directory it keeps
+        writing there: ``PETS.load(run_dir).learn()`` resumes a crashed run with no row lost or
+        duplicated (``progress.csv`` is rewritten with the checkpoint's rows). Loaded from a
+        file it has no run directory unless ``out_dir`` is given. The file is read with
+        ``torch.load(..., weights_only=True)``: it cannot run code.
 
         Raises:
             CheckpointError: a truncated/corrupt file, one that would need unpickling
                 arbitrary objects, another algorithm's file (the message names its loader),
                 or one that lacks what this version needs (naming the version that saved it).
         """
+        run_dir = Path(path) if Path(path).is_dir() else None
         state = load_checkpoint(
-            path, kind="pets", loader="PETS.load",
-            required=("config", "planner_kwargs", "model_state", "data"),
+            cls.checkpoint_file(path), kind="pets", loader="PETS.load",
+            required=("config", "env_id", "model", "device_rngs", "data", "rows", "counters"),
         )
-        cfg = state["config"]
-        planner_kwargs = dict(state["planner_kwargs"])
-        core = {k: planner_kwargs.pop(k) for k in (
-            "planning_horizon", "optim_steps", "num_candidates", "top_k", "num_particles",
-            "propagation", "objective", "optimizer",
-        )}
-        args: dict[str, Any] = dict(
-            num_members=cfg["model"]["num_members"],
-            num_elites=cfg["model"]["num_elites"],
-            hidden_sizes=tuple(cfg["model"]["hidden_sizes"]),
-            trainer_kwargs=cfg["model"]["trainer_kwargs"],
-            planner_kwargs=planner_kwargs,
-            initial_episodes=cfg["initial_episodes"],
-            initial_steps=cfg["initial_steps"],
-            retrain_every=cfg["retrain_every"],
-            retrain_every_steps=cfg["retrain_every_steps"],
-            max_episode_steps=cfg["max_episode_steps"],
-            on_nonfinite=cfg.get("on_nonfinite", "raise"),
-            **core,
+        agent = cls(
+            env if env is not None else state["env_id"], PETSConfig.from_dict(state["config"]),
+            seed=state.get("seed"), device=device if device is not None else "cpu", task=task,
+            **overrides,
         )
-        args.update(kwargs)
-        agent = cls(env if env is not None else cfg["env_id"], seed=cfg["seed"], **args)
-        agent.model.load_state_dict(state["model_state"])
-        data = state["data"]
-        agent._obs = list(data["obs"])
-        agent._act = list(data["action"])
-        agent._next_obs = list(data["next_obs"])
-        agent.episodes_done = int(state["episodes_done"])
-        agent.env_steps = int(state["env_steps"])
-        agent.fitted = bool(state["fitted"])
-        agent.rows = [dict(r) for r in state.get("rows", [])]
+        agent._restore(state)
+        target = out_dir if out_dir is not None else run_dir
+        if target is not None:
+            agent._open_run_dir(
+                target, agent.config.to_dict(), title=f"PETS on {agent.env_id}",
+                rows=agent.history,
+            )
         return agent
 
 
 # --------------------------------------------------------------------------------------------
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="mbrl train pets",
-        description=(
-            "Train PETS (probabilistic ensemble + trajectory sampling + CEM/MPC). Without "
-            f"options: {DEFAULT_ENV} at settings that learn in a few minutes on 2 CPU cores. "
-            "Writes progress.csv/.json, learning_curve.png, config.json and model.pt to --out."
-        ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-    )
-    p.add_argument("--env", default=DEFAULT_ENV, help="env id with a registered Task")
-    p.add_argument("--episodes", type=int, default=None,
-                   help="planned episodes, after the random ones (default: the env's preset, "
-                        "else 10)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default=None, help="run directory (default runs/pets/<env>-s<seed>)")
-    g = p.add_argument_group("planner (default: the env's preset, else the PETS paper's)")
-    g.add_argument("--horizon", type=int, default=None)
-    g.add_argument("--iters", type=int, default=None, help="CEM iterations per action")
-    g.add_argument("--candidates", type=int, default=None)
-    g.add_argument("--top-candidates", dest="top_k", type=int, default=None,
-                   help="CEM top-k: candidates the proposal is refitted to (not the "
-                        "ensemble's --elite-members)")
-    g.add_argument("--elites", dest="elites_deprecated", type=int, default=None,
-                   help="deprecated alias of --top-candidates")
-    g.add_argument("--particles", type=int, default=None)
-    g.add_argument("--optimizer", choices=("cem", "icem"), default="cem")
-    g.add_argument("--propagation", choices=("tsinf", "ts1", "expectation"), default="tsinf")
-    g.add_argument("--objective", choices=("mean", "mean_std", "cvar", "worst"), default="mean")
-    g.add_argument("--risk-coef", type=float, default=1.0, help="lambda of mean_std")
-    g.add_argument("--cvar-level", type=float, default=0.1)
-    g.add_argument("--epistemic-coef", type=float, default=0.0,
-                   help="<0 penalises, >0 rewards ensemble disagreement (tsinf only)")
-    g.add_argument("--disagreement-coef", type=float, default=0.0,
-                   help="penalty on the ensemble's next-state disagreement along each "
-                        "candidate's mean trajectory (an explicit risk choice; 0 = PETS)")
-    g.add_argument("--bf16", action="store_true", help="plan under bfloat16 autocast")
-    m = p.add_argument_group("model and loop")
-    m.add_argument("--ensemble-size", type=int, default=None)
-    m.add_argument("--elite-members", type=int, default=None)
-    m.add_argument("--hidden", type=int, nargs="+", default=None, help="hidden layer widths")
-    m.add_argument("--initial-episodes", type=int, default=1)
-    m.add_argument("--initial-steps", type=int, default=None,
-                   help="random transitions before the first fit (default: preset, else 0)")
-    m.add_argument("--retrain-every", type=int, default=1, help="episodes between retrains")
-    m.add_argument("--retrain-every-steps", type=int, default=None)
-    m.add_argument("--max-episode-steps", type=int, default=None)
-    m.add_argument("--max-epochs", type=int, default=None, help="cap on training epochs per fit")
-    m.add_argument("--device", default="cpu")
-    m.add_argument("--threads", type=int, default=1,
-                   help="torch.set_num_threads (0 keeps torch's default); at these model "
-                        "sizes a second thread buys little, and 1 reproduces the recorded runs")
-    m.add_argument("--no-progress", action="store_true")
-    m.add_argument("--no-save", action="store_true", help="do not write model.pt")
-    return p
-
-
-def cli_main(argv: Sequence[str] | None = None) -> int:
-    """``mbrl train pets [options]``: run PETS and write a run directory. Returns 0."""
-    args = _parser().parse_args(list(argv or []))
-    if args.elites_deprecated is not None:
-        warnings.warn("--elites is deprecated; use --top-candidates (CEM's top-k, not the "
-                      "ensemble's --elite-members).", DeprecationWarning, stacklevel=2)
-        if args.top_k is None:
-            args.top_k = args.elites_deprecated
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    preset = dict(PRESETS.get(args.env, {}))
-    episodes = args.episodes or preset.pop("episodes", 10)
-    preset.pop("episodes", None)
-    overrides = dict(
-        planning_horizon=args.horizon, optim_steps=args.iters, num_candidates=args.candidates,
-        top_k=args.top_k, num_particles=args.particles, num_members=args.ensemble_size,
-        num_elites=args.elite_members,
-        hidden_sizes=tuple(args.hidden) if args.hidden else None,
-        initial_steps=args.initial_steps,
-    )
-    kwargs = {**preset, **{k: v for k, v in overrides.items() if v is not None}}
-    if "num_members" in kwargs and args.elite_members is None:
-        kwargs["num_elites"] = min(kwargs.get("num_elites", 5), kwargs["num_members"])
-    out = Path(args.out or Path("runs") / "pets" / f"{args.env.replace('/', '_')}-s{args.seed}")
-    planner_kwargs: dict[str, Any] = dict(
-        risk_coef=args.risk_coef, cvar_level=args.cvar_level, epistemic_coef=args.epistemic_coef,
-        disagreement_coef=args.disagreement_coef,
-    )
-    if args.bf16:
-        planner_kwargs["autocast_dtype"] = torch.bfloat16
-    trainer_kwargs = dict(kwargs.pop("trainer_kwargs", {}))
-    if args.max_epochs:
-        trainer_kwargs["max_epochs"] = args.max_epochs
-    agent = PETS(
-        args.env, seed=args.seed, optimizer=args.optimizer, propagation=args.propagation,
-        objective=args.objective, planner_kwargs=planner_kwargs, trainer_kwargs=trainer_kwargs,
-        initial_episodes=args.initial_episodes, retrain_every=args.retrain_every,
-        retrain_every_steps=args.retrain_every_steps, max_episode_steps=args.max_episode_steps,
-        out_dir=out, progress=not args.no_progress, device=args.device, **kwargs,
-    )
-    if args.no_save:
-        agent.checkpoint_every = 0
-    rows = agent.learn(episodes)
-    if not args.no_save:
-        agent.save(out / "model.pt")
-    _print_summary(agent, rows, out)
-    return 0
-
-
-def _print_summary(agent: PETS, rows: list[dict[str, Any]], out: Path) -> None:
-    for r in rows:
+def _print_summary(agent: PETS) -> None:
+    for r in agent.history:
         extra = f" success={r['success']}" if "success" in r else ""
         nll = r.get("holdout_nll")
         nll_s = f" holdout_nll={nll:.3f}" if isinstance(nll, float) and math.isfinite(nll) else ""
         plan = f" plan={r['plan_ms']:.0f}ms/step" if "plan_ms" in r else " (random)"
         print(f"episode {r['episode']:3d}  return {r['return']:9.2f}  steps {r['env_steps']:6d}"
               f"{plan}{extra}{nll_s}")
-    print(f"run directory: {out}  (progress.csv, progress.json, learning_curve.png"
-          + (", model.pt)" if (out / "model.pt").exists() else ")"))
-    summary = {"env_id": agent.env_id, "episodes": len(agent.rows),
-               "best_return": max(r["return"] for r in agent.rows)}
-    atomic_write(out / "summary.json", json.dumps(summary, indent=2))
+
+
+def cli_main(argv: Sequence[str] | None = None) -> int:
+    """``mbrl train pets [options]``: run PETS and write a run directory. Returns 0.
+
+    The flags are :class:`PETSConfig`'s fields; the settings start from
+    ``PETSConfig.for_env(--env)``, as ``PETS(env_id)`` does. ``--resume RUN_DIR`` continues a
+    run from its last checkpoint.
+    """
+
+    def build(args: Any, config: PETSConfig, out: Path) -> PETS:
+        return PETS(args.env, config, seed=args.seed, device=args.device or "cpu", out_dir=out)
+
+    def resume(args: Any, run_dir: Path) -> PETS:
+        given = {k: getattr(args, k) for k in ("episodes", "progress")
+                 if getattr(args, k) is not None}
+        return PETS.load(run_dir, device=args.device, **given)
+
+    return train_cli(
+        argv,
+        prog="mbrl train pets",
+        description=(
+            "Train PETS (probabilistic ensemble + trajectory sampling + CEM/MPC). Without "
+            f"options: {DEFAULT_ENV} at its preset (learns in a few minutes on 2 CPU cores); "
+            "an env without a preset gets the PETS paper's setting. Writes config.json, "
+            "progress.csv/.json, learning_curve.png, summary.json and agent.pt to --out."
+        ),
+        config_cls=PETSConfig,
+        default_env=DEFAULT_ENV,
+        budget_field="episodes",
+        build=build,
+        resume=resume,
+        report=_print_summary,
+    )

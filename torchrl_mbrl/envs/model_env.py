@@ -186,6 +186,12 @@ class ModelEnv(ModelBasedEnvBase):
         )
 
     @property
+    def generator(self) -> torch.Generator:
+        """The generator of every draw this env makes (start states, members, model noise):
+        its ``get_state``/``set_state`` checkpoint the env's randomness."""
+        return self._gen
+
+    @property
     def elite_ids(self) -> Tensor:
         """Long `[E_elite]`: the ensemble members that propagate particles (the model's elites)."""
         return self.dynamics_model.elite_indices.to(self.device, torch.long)

@@ -1,5 +1,6 @@
 """Planners: PETS's MPC planner (a torchrl ``MPCPlannerBase``), CEM/iCEM, particle objectives."""
 
+from torchrl_mbrl.planners.config import PlannerConfig
 from torchrl_mbrl.planners.objectives import OBJECTIVES, ParticleObjective, sanitize_scores
 from torchrl_mbrl.planners.optimizers import (
     CEMOptimizer,
@@ -19,6 +20,7 @@ __all__ = [
     "OptimResult",
     "PETSPlanner",
     "ParticleObjective",
+    "PlannerConfig",
     "colored_noise",
     "sanitize_scores",
     "truncated_normal",

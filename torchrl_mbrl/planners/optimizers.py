@@ -16,7 +16,10 @@ from collections.abc import Callable
 
 import torch
 
+from torchrl_mbrl.planners.config import PlannerConfig
 from torchrl_mbrl.planners.objectives import sanitize_scores
+
+_CFG = PlannerConfig()  # the keyword defaults (the PETS paper's) live there
 
 __all__ = [
     "CEMOptimizer",
@@ -201,12 +204,12 @@ class CEMOptimizer:
         action_dim: int,
         horizon: int,
         *,
-        num_candidates: int = 350,
-        top_k: int = 35,
-        optim_steps: int = 5,
-        alpha: float = 0.1,
-        init_std: float = 0.5,
-        min_std: float = 0.05,
+        num_candidates: int = _CFG.num_candidates,
+        top_k: int = _CFG.top_k,
+        optim_steps: int = _CFG.optim_steps,
+        alpha: float = _CFG.alpha,
+        init_std: float = _CFG.init_std,
+        min_std: float = _CFG.min_std,
         return_mode: str = "mean",
         generator: torch.Generator | None = None,
         device: torch.device | str | None = None,
@@ -389,9 +392,9 @@ class ICEMOptimizer(CEMOptimizer):
         action_dim: int,
         horizon: int,
         *,
-        beta: float = 2.0,
-        population_decay: float = 1.25,
-        keep_top_fraction: float = 0.3,
+        beta: float = _CFG.beta,
+        population_decay: float = _CFG.population_decay,
+        keep_top_fraction: float = _CFG.keep_top_fraction,
         return_mode: str = "best",
         **kwargs,
     ) -> None:

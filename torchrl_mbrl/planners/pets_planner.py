@@ -17,6 +17,7 @@ from torchrl.modules.planners import MPCPlannerBase
 
 from torchrl_mbrl.checks import NonFiniteError
 from torchrl_mbrl.models.dynamics import PROPAGATIONS
+from torchrl_mbrl.planners.config import PlannerConfig
 from torchrl_mbrl.planners.objectives import ParticleObjective, sanitize_scores
 from torchrl_mbrl.planners.optimizers import CEMOptimizer, ICEMOptimizer, OptimResult
 
@@ -27,6 +28,8 @@ __all__ = ["ON_NONFINITE", "PROPAGATIONS", "PETSPlanner"]
 
 #: What :class:`PETSPlanner` does when every candidate's score is non-finite.
 ON_NONFINITE = ("raise", "previous_plan")
+
+_CFG = PlannerConfig()  # the keyword defaults below (the PETS paper's setting) live there
 
 
 class PETSPlanner(MPCPlannerBase):
@@ -94,7 +97,10 @@ class PETSPlanner(MPCPlannerBase):
             takes the start state under ``model_observation_key``. The fast path needs
             ``step_tensors(obs, action, member, done, *, propagation, dtype)`` and
             ``elite_ids`` (as :class:`~torchrl_mbrl.envs.ModelEnv` has them).
-        planning_horizon (int): ``H``.
+        planning_horizon (int): ``H``. Every default is the PETS paper's setting, declared
+            once in :class:`~torchrl_mbrl.planners.PlannerConfig`
+            (``PETSPlanner(model_env, **PlannerConfig().planner_kwargs())`` is the default
+            planner).
         optim_steps (int): CEM iterations per action.
         num_candidates (int): action sequences per iteration (iCEM: of the first iteration).
         top_k (int): top candidates per iteration (CEM's "elites": the candidates the
@@ -176,29 +182,29 @@ class PETSPlanner(MPCPlannerBase):
     def __init__(
         self,
         model_env: EnvBase,
-        planning_horizon: int = 15,
-        optim_steps: int = 5,
-        num_candidates: int = 350,
-        top_k: int = 35,
-        num_particles: int = 20,
-        propagation: str = "tsinf",
-        objective: str = "mean",
-        alpha: float = 0.1,
+        planning_horizon: int = _CFG.planning_horizon,
+        optim_steps: int = _CFG.optim_steps,
+        num_candidates: int = _CFG.num_candidates,
+        top_k: int = _CFG.top_k,
+        num_particles: int = _CFG.num_particles,
+        propagation: str = _CFG.propagation,
+        objective: str = _CFG.objective,
+        alpha: float = _CFG.alpha,
         *,
-        optimizer: str = "cem",
-        risk_coef: float = 1.0,
-        cvar_level: float = 0.1,
-        epistemic_coef: float = 0.0,
-        disagreement_coef: float = 0.0,
-        init_std: float = 0.5,
-        min_std: float = 0.05,
-        return_mode: str | None = None,
-        beta: float = 2.0,
-        population_decay: float = 1.25,
-        keep_top_fraction: float = 0.3,
-        warm_start: bool = True,
+        optimizer: str = _CFG.optimizer,
+        risk_coef: float = _CFG.risk_coef,
+        cvar_level: float = _CFG.cvar_level,
+        epistemic_coef: float = _CFG.epistemic_coef,
+        disagreement_coef: float = _CFG.disagreement_coef,
+        init_std: float = _CFG.init_std,
+        min_std: float = _CFG.min_std,
+        return_mode: str | None = _CFG.return_mode,
+        beta: float = _CFG.beta,
+        population_decay: float = _CFG.population_decay,
+        keep_top_fraction: float = _CFG.keep_top_fraction,
+        warm_start: bool = _CFG.warm_start,
         autocast_dtype: torch.dtype | None = None,
-        on_nonfinite: str = "raise",
+        on_nonfinite: str = _CFG.planner_on_nonfinite,
         seed: int | None = None,
         observation_key: Any = "observation",
         model_observation_key: Any = "observation",

@@ -489,11 +489,15 @@ class TestTopCandidatesRename:
         assert planner.settings()["keep_top_fraction"] == 0.25
 
     def test_cli_flag(self):
-        from torchrl_mbrl.pets import _parser
+        import argparse
 
-        assert _parser().parse_args(["--top-candidates", "7"]).top_k == 7
-        old = _parser().parse_args(["--elites", "3"])
-        assert old.elites_deprecated == 3 and old.top_k is None
+        from torchrl_mbrl.pets import PETSConfig
+
+        parser = argparse.ArgumentParser()
+        PETSConfig.add_arguments(parser)
+        args = parser.parse_args(["--top-candidates", "7", "--elites", "3"])
+        # CEM's top-k and the ensemble's elite members are two options with two flags
+        assert PETSConfig.overrides_from_args(args) == {"top_k": 7, "num_elites": 3}
 
     def test_optimizer_sampling_is_public(self):
         opt = CEMOptimizer(2, 3, num_candidates=8, top_k=2,

@@ -75,7 +75,8 @@ def build(algo: str, k: int, fault: str, out_dir: Path | None = None, **kwargs: 
 
 
 def learn(agent: Any, n: int = 1) -> Any:
-    return agent.learn(n)
+    result = agent.learn(n)  # learn returns the agent (rows in .history) or the rows
+    return getattr(result, "history", result)
 
 
 def stored_rows(agent: Any) -> int:
@@ -140,7 +141,7 @@ class TestNonFiniteAtCollection:
 
 
 def _checkpoint(algo: str, run: Path) -> Path:
-    return run / ("model.pt" if algo == "pets" else "pilco.pt")
+    return run / ("agent.pt" if algo == "pets" else "pilco.pt")
 
 
 def _load(algo: str, path: Path) -> Any:
@@ -221,11 +222,11 @@ class TestCrashesAndWrites:
         run = tmp_path / "run"
         agent = build("pets", 10**6, "none", out_dir=run)
         agent.learn(1)
-        assert PETS.load(run / "model.pt", progress=False).episodes_done == 2
+        assert PETS.load(run / "agent.pt", progress=False).episodes_done == 2
         agent.learn(1)
-        loaded = PETS.load(run / "model.pt", progress=False)
-        assert loaded.episodes_done == 3 and len(loaded.rows) == 3
-        assert loaded.rows == agent.rows
+        loaded = PETS.load(run / "agent.pt", progress=False)
+        assert loaded.episodes_done == 3 and len(loaded.history) == 3
+        assert loaded.history == agent.history
 
 
 class Payload:
@@ -298,7 +299,7 @@ class TestFiles:
 
     def test_missing_entries_name_the_saving_version(self, files, tmp_path) -> None:
         state = torch.load(files["PETS.load"], weights_only=True)
-        del state["planner_kwargs"]
+        del state["counters"]
         state[tio._FORMAT_KEY]["version"] = "0.0.1"
         torch.save(state, tmp_path / "old.pt")
         with pytest.raises(CheckpointError, match=r"saved by torchrl_mbrl 0\.0\.1 without"):
@@ -319,7 +320,8 @@ _SCRIPT = textwrap.dedent(
     out = []
     for algo in ("pets", "pilco"):
         agent = build(algo, 10**6, "none")
-        rows = agent.learn(1)
+        result = agent.learn(1)
+        rows = getattr(result, "history", result)
         module = agent.model if algo == "pets" else agent.controller
         h = hashlib.sha256()
         for v in module.state_dict().values():

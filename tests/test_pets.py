@@ -165,6 +165,7 @@ class TestPETS:
         from torchrl_mbrl.planners import CEMOptimizer, ICEMOptimizer
 
         cfg = PlannerConfig().planner_kwargs()
+        del cfg["return_mode"]  # None: each optimiser's own (CEM "mean", iCEM "best")
         for fn in (PETSPlanner.__init__, CEMOptimizer.__init__, ICEMOptimizer.__init__):
             for name, param in inspect.signature(fn).parameters.items():
                 if name in cfg and param.default is not inspect.Parameter.empty:
@@ -255,13 +256,24 @@ _KILLED_RUN = textwrap.dedent(
     cli.main(["train", "pets", *sys.argv[3:]])
     """
 )
-EPISODE = 12
+EPISODE = 10
 KILL_FLAGS = [
-    "--env", "Pendulum-v1", "--seed", "5", "--episodes", "4", "--max-episode-steps",
+    "--env", "Pendulum-v1", "--seed", "5", "--episodes", "3", "--max-episode-steps",
     str(EPISODE), "--horizon", "4", "--iters", "2", "--candidates", "12",
     "--top-candidates", "3", "--particles", "2", "--ensemble-size", "3", "--elites", "2",
     "--hidden", "16", "--max-epochs", "4", "--no-progress", "--threads", "1",
 ]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("ref") / "run"
+    threads = torch.get_num_threads()
+    try:
+        assert cli.main(["train", "pets", *KILL_FLAGS, "--out", str(out)]) == 0
+    finally:
+        torch.set_num_threads(threads)
+    return out
 
 
 @pytest.mark.parametrize(
@@ -269,7 +281,7 @@ KILL_FLAGS = [
     # step 1 of make_env's probe + 2 episodes + 5 steps into the third; the 3rd save call
     [("mid_episode", 1 + 2 * EPISODE + 5), ("in_checkpoint", 3)],
 )
-def test_sigkill_then_resume_is_the_uninterrupted_run(tmp_path, mode, kill_at):
+def test_sigkill_then_resume_is_the_uninterrupted_run(tmp_path, uninterrupted, mode, kill_at):
     run = tmp_path / "run"
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
     proc = subprocess.run(
@@ -279,16 +291,14 @@ def test_sigkill_then_resume_is_the_uninterrupted_run(tmp_path, mode, kill_at):
     assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
     logged = json.loads((run / "progress.json").read_text())
     assert [r["episode"] for r in logged] == ([0, 1] if mode == "mid_episode" else [0, 1, 2])
-    # resume through the CLI (in this process), then the same run uninterrupted
     threads = torch.get_num_threads()
-    try:
+    try:  # resume through the CLI, in this process
         assert cli.main(["train", "pets", "--resume", str(run), "--threads", "1"]) == 0
-        assert cli.main(["train", "pets", *KILL_FLAGS, "--out", str(tmp_path / "ref")]) == 0
     finally:
         torch.set_num_threads(threads)
-    resumed, ref = PETS.load(run), PETS.load(tmp_path / "ref")
+    resumed, ref = PETS.load(run), PETS.load(uninterrupted)
     episodes = [r["episode"] for r in resumed.history]
-    assert episodes == list(range(5))  # 1 random + 4 planned, each once
+    assert episodes == list(range(4))  # 1 random + 3 planned, each once
     with (run / "progress.csv").open() as f:
         csv_rows = list(csv.DictReader(f))
     assert [int(r["episode"]) for r in csv_rows] == episodes

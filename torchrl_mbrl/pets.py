@@ -574,7 +574,8 @@ class PETS(RunDirMixin):
         """Save everything a resumed run needs to be the same run: the config, the model
         (weights, normalisers, elites, the trainer's Adam state), every random stream (the
         model's, the trainer's, the model env's, the planner's, the random actions' and the
-        gym env's ``np_random`` and action-space RNGs), the data, the counters and the rows.
+        gym env's ``np_random`` and action-space RNGs), the planner's warm start (so a loaded
+        agent plans the same next action), the data, the counters and the rows.
 
         The file holds only tensors and plain containers, written atomically (a failing write
         leaves the previous file intact) with :func:`torchrl_mbrl.io.save_checkpoint`.
@@ -603,8 +604,8 @@ class PETS(RunDirMixin):
                 "device": self.device.type,
                 "model": model.generator.get_state(),
                 "model_env": self.model_env.generator.get_state(),
-                "planner": self.planner.generator.get_state(),
             },
+            "planner": self.planner.warm_start_state(),
             "random_actions_rng": self._rng.bit_generator.state,
             "env_rng": env_rng,
             "data": {"obs": obs, "action": act, "next_obs": next_obs},
@@ -615,7 +616,6 @@ class PETS(RunDirMixin):
                 "env_steps": self.env_steps,
                 "steps_since_fit": self._steps_since_fit,
                 "fitted": self.fitted,
-                "total_model_rows": self.planner.total_model_rows,
                 "cpu_time_s": self._cpu_offset + time.process_time() - self._cpu_start,
             },
         }
@@ -630,8 +630,9 @@ class PETS(RunDirMixin):
         if rngs["device"] == self.device.type:
             self.model.generator.set_state(rngs["model"])
             self.model_env.generator.set_state(rngs["model_env"])
-            self.planner.generator.set_state(rngs["planner"])
+            self.planner.load_warm_start_state(state["planner"])
         else:
+            self.planner.total_model_rows = int(state["planner"]["total_model_rows"])
             warnings.warn(
                 f"the checkpoint's model/planner generators are {rngs['device']} generators; "
                 f"on {self.device.type} they restart from the seed (the run continues, but "
@@ -652,7 +653,6 @@ class PETS(RunDirMixin):
         self.env_steps = int(c["env_steps"])
         self._steps_since_fit = int(c["steps_since_fit"])
         self.fitted = bool(c["fitted"])
-        self.planner.total_model_rows = int(c["total_model_rows"])
         self._cpu_offset = float(c["cpu_time_s"])
         self._cpu_start = time.process_time()
         self.history = [dict(r) for r in state["rows"]]
@@ -689,7 +689,8 @@ class PETS(RunDirMixin):
         run_dir = Path(path) if Path(path).is_dir() else None
         state = load_checkpoint(
             cls.checkpoint_file(path), kind="pets", loader="PETS.load",
-            required=("config", "env_id", "model", "device_rngs", "data", "rows", "counters"),
+            required=("config", "env_id", "model", "device_rngs", "planner", "data", "rows",
+                      "counters"),
         )
         agent = cls(
             env if env is not None else state["env_id"], PETSConfig.from_dict(state["config"]),

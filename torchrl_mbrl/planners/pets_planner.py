@@ -364,6 +364,25 @@ class PETSPlanner(MPCPlannerBase):
         self._plan = None
         self._top = None
 
+    def warm_start_state(self) -> dict[str, Any]:
+        """The state the next call starts from: the previous plan ``[B, H, A]``, iCEM's
+        carried top candidates ``[B, K, H, A]`` (normalised units; ``None`` after
+        :meth:`reset`) and the sampling generator's state. With :meth:`load_warm_start_state`
+        a checkpointed planner plans the same actions as the original."""
+        return {
+            "plan": None if self._plan is None else self._plan.detach().cpu(),
+            "top": None if self._top is None else self._top.detach().cpu(),
+            "generator": self.generator.get_state(),
+            "total_model_rows": self.total_model_rows,
+        }
+
+    def load_warm_start_state(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`warm_start_state`'s output (same device type as it was saved on)."""
+        self._plan = None if state["plan"] is None else state["plan"].to(self._device)
+        self._top = None if state["top"] is None else state["top"].to(self._device)
+        self.generator.set_state(state["generator"])
+        self.total_model_rows = int(state["total_model_rows"])
+
     def settings(self) -> dict[str, Any]:
         """The constructor settings (JSON-friendly) that reproduce this planner's behaviour."""
         opt = self.optimizer

@@ -48,9 +48,11 @@ from torchrl.modules.planners import CEMPlanner
 from torchrl_mbrl.envs import get_task
 from torchrl_mbrl.envs.model_env import ModelEnv
 from torchrl_mbrl.models import DynamicsModel
-from torchrl_mbrl.planners import PETSPlanner
+from torchrl_mbrl.planners import PETSPlanner, PlannerConfig
 
-REF = dict(planning_horizon=15, optim_steps=5, num_candidates=350, top_k=35, num_particles=20)
+# The PETS paper's reference setting, as PlannerConfig declares it.
+REF = {k: v for k, v in PlannerConfig().planner_kwargs().items() if k in (
+    "planning_horizon", "optim_steps", "num_candidates", "top_k", "num_particles")}
 
 
 def cpu_name() -> str:

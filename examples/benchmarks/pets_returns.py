@@ -1,7 +1,7 @@
 """PETS returns per episode over seeds, and CEM vs iCEM at a fixed share of the model calls.
 
 For every env, optimizer and seed this runs :class:`torchrl_mbrl.pets.PETS` with the env's
-preset (:data:`torchrl_mbrl.pets.PRESETS`) and records each episode's return, success,
+preset (``PETSConfig.preset(env_id)``) and records each episode's return, success,
 particle-steps through the model per action (the model-call budget), planning time and CPU
 time. iCEM gets ``--icem-budget`` of CEM's candidate evaluations per action (its population
 is sized so), so "iCEM reaches CEM's returns" is measured at that share of model calls.
@@ -28,36 +28,36 @@ from typing import Any
 
 import torch
 
-from torchrl_mbrl.pets import PETS, PRESETS
+from torchrl_mbrl.pets import PETS, PETSConfig
 from torchrl_mbrl.planners import CEMOptimizer, ICEMOptimizer
 
 
-def icem_candidates(preset: dict[str, Any], share: float) -> int:
+def icem_candidates(planner: Any, share: float) -> int:
     """Largest iCEM first population whose evaluations per action are <= share x CEM's."""
-    cem = CEMOptimizer(1, preset["planning_horizon"], num_candidates=preset["num_candidates"],
-                       top_k=preset["top_k"], optim_steps=preset["optim_steps"])
+    cem = CEMOptimizer(1, planner.planning_horizon, num_candidates=planner.num_candidates,
+                       top_k=planner.top_k, optim_steps=planner.optim_steps)
     budget = share * cem.evaluations_per_call()
-    best = 2 * preset["top_k"]
-    for n in range(2 * preset["top_k"], preset["num_candidates"] + 1):
-        icem = ICEMOptimizer(1, preset["planning_horizon"], num_candidates=n,
-                             top_k=preset["top_k"], optim_steps=preset["optim_steps"])
+    best = 2 * planner.top_k
+    for n in range(2 * planner.top_k, planner.num_candidates + 1):
+        icem = ICEMOptimizer(1, planner.planning_horizon, num_candidates=n,
+                             top_k=planner.top_k, optim_steps=planner.optim_steps)
         if icem.evaluations_per_call() <= budget:
             best = n
     return best
 
 
 def run(env_id: str, optimizer: str, seed: int, args: argparse.Namespace) -> dict[str, Any]:
-    preset = dict(PRESETS[env_id])
-    episodes = args.episodes or preset.pop("episodes")
-    preset.pop("episodes", None)
+    config = PETSConfig.preset(env_id).replace(optimizer=optimizer, progress=False)
+    if args.episodes:
+        config = config.replace(episodes=args.episodes)
     if optimizer == "icem":
-        preset["num_candidates"] = icem_candidates(preset, args.icem_budget)
+        config = config.replace(num_candidates=icem_candidates(config.planner, args.icem_budget))
     out = Path(args.run_dir) / f"{env_id.replace('/', '_')}-{optimizer}-s{seed}"
-    agent = PETS(env_id, seed=seed, optimizer=optimizer, out_dir=out, progress=False, **preset)
-    rows = agent.learn(episodes)  # planned episodes, after the random phase
+    agent = PETS(env_id, config, seed=seed, out_dir=out)
+    rows = agent.learn().history  # config.episodes planned episodes, after the random phase
     planned = [r for r in rows if not r["random"]]
     return dict(env_id=env_id, optimizer=optimizer, seed=seed, rows=rows,
-                num_candidates=preset["num_candidates"],
+                num_candidates=config.planner.num_candidates,
                 model_rows_per_step=statistics.mean(r["model_rows_per_step"] for r in planned),
                 plan_ms=statistics.mean(r["plan_ms"] for r in planned),
                 cpu_time_s=rows[-1]["cpu_time_s"], wall_time_s=rows[-1].get("wall_time_s"))
@@ -81,7 +81,7 @@ def verdict(env_id: str, rows: list[dict[str, Any]]) -> str:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--envs", nargs="+", default=list(PRESETS))
+    p.add_argument("--envs", nargs="+", default=list(PETSConfig.presets)[:3])
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
     p.add_argument("--optimizers", nargs="+", default=["cem", "icem"])
     p.add_argument("--episodes", type=int, default=None,

@@ -5,8 +5,9 @@ Random episodes last about 5 steps, so the preset first collects 100 random tran
 function is known, so the planner avoids falling within its horizon; it does not see the
 cart's rail limit until the model has data near it.
 
-The script also shows resuming: it learns two planned episodes, then a new process's worth
-of ``PETS.load(run_dir).learn()`` finishes the preset's budget in the same run directory.
+The script also shows resuming: it learns two planned episodes, then
+``PETS.load(run_dir).learn()`` (as after a crash, in a new process) finishes the preset's
+budget in the same run directory.
 
 Usage::
 

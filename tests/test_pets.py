@@ -344,5 +344,6 @@ class TestLearning:
             torch.set_num_threads(threads)
         planned = [r["return"] for r in rows if not r["random"]]
         assert random_mean < 10.0
-        # measured: random 5.3, planned [27, 55, 91] (100-step cap)
+        # measured: random 5.3, planned [56, 65, 92] (100-step cap; seed streams of issue 12;
+        # [27, 55, 91] with the earlier seed+k streams)
         assert max(planned) >= 8 * random_mean, (planned, random_mean)

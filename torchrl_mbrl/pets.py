@@ -341,6 +341,7 @@ class PETS(RunDirMixin):
     # -- configuration ------------------------------------------------------------------------
     @property
     def on_nonfinite(self) -> str:
+        """``config.on_nonfinite``: ``"raise"`` or ``"drop"`` a real transition with NaN/inf."""
         return self.config.on_nonfinite
 
     @property
@@ -578,7 +579,9 @@ class PETS(RunDirMixin):
         agent plans the same next action), the data, the counters and the rows.
 
         The file holds only tensors and plain containers, written atomically (a failing write
-        leaves the previous file intact) with :func:`torchrl_mbrl.io.save_checkpoint`.
+        leaves the previous file intact) with :func:`torchrl_mbrl.io.save_checkpoint`. Torch's
+        global RNG is not saved: nothing in the loop draws from it. A torchrl env that wraps
+        no gymnasium env keeps its own RNG (not saved).
         """
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)

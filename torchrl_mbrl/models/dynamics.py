@@ -20,7 +20,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import torch
-from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 
 from torchrl_mbrl.checks import NonFiniteError
@@ -30,6 +29,8 @@ from torchrl_mbrl.models.ensemble import GaussianEnsemble
 from torchrl_mbrl.models.training import EnsembleTrainer, FitReport, check_finite
 
 if TYPE_CHECKING:
+    from tensordict.nn import TensorDictModule
+
     from torchrl_mbrl.envs.tasks import Task
 
 __all__ = ["PROPAGATIONS", "DynamicsModel", "DynamicsPrediction"]
@@ -665,6 +666,8 @@ class DynamicsModel(nn.Module):
             >>> td["next", "observation"].shape
             torch.Size([5, 3])
         """
+        from tensordict.nn import TensorDictModule  # only here: keeps the models torchrl-free
+
         if propagation not in PROPAGATIONS:
             raise ValueError(f"propagation must be one of {PROPAGATIONS}, got {propagation!r}.")
         in_keys = ["observation", "action"] + (["member"] if propagation == "tsinf" else [])

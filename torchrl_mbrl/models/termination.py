@@ -56,9 +56,11 @@ class TerminationModel(nn.Module):
         seed (int, optional): seeds the weights, the split and the minibatches.
 
     Examples:
-        >>> model = TerminationModel(2, steps=200, seed=0)
-        >>> next_obs = torch.randn(500, 2)
-        >>> report = model.fit(next_obs, next_obs[:, 0] > 1.0)
+        >>> model = TerminationModel(2, hidden_sizes=(16,), steps=60, lr=1e-2, seed=0)
+        >>> next_obs = torch.randn(500, 2, generator=torch.Generator().manual_seed(0))
+        >>> report = model.fit(next_obs, next_obs[:, 0] > 1.0)  # terminal past x = 1
+        >>> report.num_rows, report.holdout_rows, report.steps
+        (500, 100, 60)
         >>> model(None, None, torch.tensor([[3.0, 0.0], [-3.0, 0.0]]))
         tensor([ True, False])
     """

@@ -150,7 +150,7 @@ class GPDynamics(nn.Module):
     Examples:
         >>> X = torch.randn(50, 3, dtype=torch.float64)
         >>> Y = torch.stack([torch.sin(X[:, 0]), X[:, 1] * X[:, 2]], -1)
-        >>> gp = GPDynamics(seed=0).fit(X, Y)
+        >>> gp = GPDynamics(fit_iters=20, seed=0).fit(X, Y)
         >>> mean, var = gp.predict(X[:4])
         >>> mean.shape, var.shape
         (torch.Size([4, 2]), torch.Size([4, 2]))

@@ -59,9 +59,6 @@ class Case:
     modules: Callable[[Any], dict[str, torch.nn.Module]]  # the learned parameters
     typo: tuple[str, str]  # a misspelt option and the option the error must name
     load_kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
-    # what starting a fresh episode resets before acting (PETS: the planner's warm start,
-    # which is per-episode state and not part of a checkpoint)
-    new_episode: Callable[[Any], None] = lambda agent: None
 
     @property
     def agent_cls(self) -> Any:
@@ -100,7 +97,6 @@ CASES = [
         modules=lambda agent: {"model": agent.model},
         typo=("num_particle", "num_particles"),
         load_kwargs={"progress": False},
-        new_episode=lambda agent: agent.planner.reset(),
     ),
     Case(
         algo="pilco",
@@ -274,9 +270,7 @@ class TestRunDirectory:
         assert loaded.config == agent.config  # rebuilt from the saved config dict
         assert loaded.history == agent.history and loaded.budget_done == agent.budget_done
         obs = _obs_batch(case.env_id)
-        # both act from the state saved in the file (PETS' planner stream included)
-        case.new_episode(agent)
-        case.new_episode(loaded)
+        # both act from the state saved in the file (PETS' planner stream and warm start)
         np.testing.assert_array_equal(case.actions(loaded, obs), case.actions(agent, obs))
 
     def test_load_of_the_run_dir_continues_its_rows(

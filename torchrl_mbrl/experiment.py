@@ -61,7 +61,8 @@ class RunLogger:
         >>> import tempfile
         >>> log = RunLogger(tempfile.mkdtemp(), config={"algo": "pets"})
         >>> log.log({"episode": 0, "env_steps": 200, "return": -1200.0})
-        >>> log.plot()
+        >>> log.plot().name
+        'learning_curve.png'
         >>> sorted(p.name for p in log.out_dir.iterdir())
         ['config.json', 'learning_curve.png', 'progress.csv', 'progress.json']
     """

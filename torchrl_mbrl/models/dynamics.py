@@ -23,6 +23,7 @@ import torch
 from torch import Tensor, nn
 
 from torchrl_mbrl.checks import NonFiniteError
+from torchrl_mbrl.config import spawn_seeds
 from torchrl_mbrl.io import load_checkpoint, save_checkpoint
 from torchrl_mbrl.models.config import EnsembleConfig
 from torchrl_mbrl.models.ensemble import GaussianEnsemble
@@ -173,6 +174,8 @@ class DynamicsModel(nn.Module):
             seed = int(torch.randint(2**31, ()).item())
         self.seed = int(seed)
         self._init_kwargs["seed"] = self.seed
+        # independent streams for the weights, the trainer (bootstrap, batches) and sampling
+        seeds = spawn_seeds(self.seed, ["weights", "trainer", "sampling"])
         pre_dim = task.preprocessed_obs_dim if task is not None else self.obs_dim
         self.in_features = pre_dim + self.action_dim
         self.out_features = self.obs_dim + int(self.learn_reward)
@@ -184,15 +187,15 @@ class DynamicsModel(nn.Module):
             hidden_sizes,
             num_elites=num_elites,
             device=self.device,
-            seed=self.seed,
+            seed=seeds["weights"],
             **kwargs,
         )
         self.num_members = self.ensemble.num_members
         self.trainer = EnsembleTrainer(
-            self.ensemble, seed=self.seed + 1, **dict(trainer_kwargs or {})
+            self.ensemble, seed=seeds["trainer"], **dict(trainer_kwargs or {})
         )
         self.generator = torch.Generator(device=self.device)
-        self.generator.manual_seed(self.seed + 2)
+        self.generator.manual_seed(seeds["sampling"])
         f = {"device": self.device}
         self.register_buffer("input_mean", torch.zeros(self.in_features, **f))
         self.register_buffer("input_std", torch.ones(self.in_features, **f))

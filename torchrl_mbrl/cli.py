@@ -17,7 +17,7 @@ __all__ = ["main"]
 _ALGORITHMS = {
     "pets": "torchrl_mbrl.pets",
     "mbpo": "sb3_mbrl.cli",
-    "pilco": "torchrl_mbrl.pilco.cli",
+    "pilco": "torchrl_mbrl.pilco.trainer",
 }
 
 

@@ -9,6 +9,9 @@ Per trial (Deisenroth & Rasmussen, 2011):
    (:func:`~torchrl_mbrl.pilco.propagate`), by its autograd gradient (L-BFGS or Adam);
 3. run the policy on the real env once and add its transitions to the data.
 
+Every default lives in :class:`PILCOConfig`; ``mbrl train pilco`` (:func:`cli_main`) builds its
+flags from it.
+
 Note:
     ``J`` is an approximation, not an exact expectation: each step projects the state
     distribution onto a Gaussian, and the rollout treats model uncertainty as independent
@@ -18,14 +21,17 @@ Note:
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import copy
+import dataclasses
 import math
 import os
 import time
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar, Literal
 
 import gymnasium as gym
 import numpy as np
@@ -33,16 +39,20 @@ import torch
 from torch import Tensor
 
 from torchrl_mbrl.checks import NonFiniteError, OnNonFinite, check_transition
-from torchrl_mbrl.experiment import RunLogger
+from torchrl_mbrl.config import Config, option, spawn_seeds
+from torchrl_mbrl.experiment import RunDirMixin, train_cli
 from torchrl_mbrl.io import load_checkpoint, save_checkpoint
 from torchrl_mbrl.pilco.controllers import LinearController, RBFController
 from torchrl_mbrl.pilco.gp import GPDynamics
 from torchrl_mbrl.pilco.propagation import augment_angles, augmented_input_indices, propagate
 from torchrl_mbrl.pilco.setups import PILCOSetup, get_setup
 
-__all__ = ["PILCO"]
+__all__ = ["PILCO", "PILCOConfig", "cli_main"]
 
 F64 = torch.float64
+DEFAULT_ENV = "mbrl/CartPoleSwingUp-v0"
+# The run's independent random streams (spawn_seeds order: append new names at the end).
+SEED_STREAMS = ("env", "action_space", "random_actions", "controller", "gp", "restarts")
 
 
 def _wrap_angle(x: np.ndarray) -> np.ndarray:
@@ -62,97 +72,159 @@ def _plain(value: Any) -> Any:
     return value
 
 
-class PILCO:
+@dataclasses.dataclass
+class PILCOConfig(Config):
+    """Every setting of a PILCO run, with its default (the ``mbrl train pilco`` flags alike).
+
+    ``PILCO(env_id)`` uses :meth:`for_env`: the preset of the id when it has one (below),
+    else these defaults. Keyword overrides of :class:`PILCO` and the CLI flags replace single
+    fields.
+
+    Examples:
+        >>> PILCOConfig.for_env("mbrl/CartPoleSwingUp-v0").opt_iters  # the preset
+        50
+        >>> PILCOConfig().replace(num_basis=10, controller="linear").num_basis
+        10
+    """
+
+    algo: ClassVar[str] = "pilco"
+    presets: ClassVar[dict[str, dict[str, Any]]] = {
+        # examples/benchmarks/results/pilco_swingup.md: with 50 L-BFGS iterations per trial
+        # (<= 62 evaluations of J), 3 of 3 seeds solved the swing-up by trial 3-5.
+        "mbrl/CartPoleSwingUp-v0": {"opt_iters": 50},
+        # Same file: 30 iterations per trial solved the Pendulum swing-up by trial 4-5
+        # in 3 of 3 seeds (returns -357 to -347 at the first success; random: -695).
+        "Pendulum-v1": {"opt_iters": 30},
+    }
+
+    trials: int = option(10, help="policy-search trials of a run (after the random rollouts)")
+    controller: str = option(
+        "rbf",
+        help="'rbf' (RBFController) or 'linear' (LinearController); a controller module "
+        "passed as PILCO(controller=module) is recorded here by its class name",
+    )
+    num_basis: int = option(50, help="RBF basis functions")
+    squash: Literal["sin3", "sin", "none"] = option(
+        "sin3", help="squashing of the controller output to the action bounds"
+    )
+    horizon: int | None = option(None, help="planning horizon in steps (none: the episode)")
+    num_random_rollouts: int = option(
+        1, help="rollouts with uniform random actions before trial 1", flag="--random-rollouts"
+    )
+    optimizer: Literal["lbfgs", "adam"] = option("lbfgs", help="policy optimiser")
+    opt_iters: int = option(100, help="L-BFGS iterations or Adam steps per trial")
+    opt_restarts: int = option(
+        0, help="extra optimisations from perturbed parameters per trial (best kept)"
+    )
+    lr: float = option(0.01, help="Adam's learning rate (L-BFGS uses a line search)")
+    max_inducing: int | None = option(
+        300, help="the GP goes sparse (FITC) above this many points (none: always full)"
+    )
+    gp_kwargs: dict = option(
+        default_factory=dict, help="more keyword arguments of GPDynamics", cli=False
+    )
+    stop_on_success: bool = option(False, help="end the run at the first successful trial")
+    on_nonfinite: Literal["raise", "drop"] = option(
+        "raise", help="a NaN/inf real step: raise, or drop it and end the rollout there"
+    )
+    progress: bool = option(True, help="show a progress bar")
+
+
+class PILCO(RunDirMixin):
     """PILCO: probabilistic inference for learning control, as a standalone trainer.
 
     Args:
         env (str or gym.Env): an env id with a PILCO setup (``mbrl/CartPoleSwingUp-v0``,
             ``Pendulum-v1``; see :func:`~torchrl_mbrl.pilco.setups.get_setup`) or an env
             together with ``setup=``.
+        config (PILCOConfig, optional): the run's settings (default
+            ``PILCOConfig.for_env(env_id)``: the id's preset, else the defaults).
 
     Keyword Args:
-        seed (int, optional): seeds the env, the random rollouts, the controller's initial
-            parameters and the GP's subset draws; the same seed gives the same run on CPU.
-        setup (PILCOSetup, optional): overrides the built-in setup of the id.
-        controller (str or nn.Module): ``"rbf"`` (default, :class:`RBFController`),
-            ``"linear"`` (:class:`LinearController`) or a controller instance with
-            ``moment_match`` and ``forward`` over the augmented state.
-        num_basis (int): RBF basis functions (default 50).
-        squash (str): ``"sin3"`` (default, PILCO's), ``"sin"`` or ``"none"``.
-        horizon (int, optional): planning horizon in steps (default: the setup's episode length).
-        num_random_rollouts (int): rollouts with uniform random actions before the first
-            trial (default 1).
-        optimizer (str): ``"lbfgs"`` (default) or ``"adam"``.
-        opt_iters (int): L-BFGS iterations or Adam steps per trial (default 100).
-        opt_restarts (int): extra optimisations from perturbed parameters per trial; the
-            best of all is kept (default 0).
-        lr (float): Adam's learning rate (default 0.01; L-BFGS uses a line search).
-        max_inducing (int, optional): the GP goes sparse (FITC) above this many points
-            (default 300).
-        gp_kwargs (dict, optional): more keyword arguments of :class:`GPDynamics`.
+        seed (int, optional): the run's seed; :func:`~torchrl_mbrl.config.spawn_seeds`
+            derives independent streams from it for the env's resets, the action space, the
+            random rollouts' actions, the controller's initial parameters, the GP's subset
+            draws and the optimiser restarts. The same seed gives the same run on CPU.
         device (str or torch.device): where the GP, controller and cost live (default CPU).
-        out_dir (str or Path, optional): run directory (``config.json``, ``progress.csv`` /
-            ``.json``, ``learning_curve.png``, ``pilco.pt`` saved after every trial); nothing
-            is written without it. Every file is written atomically, and the directory's
-            writability is checked before every trial.
-        progress (bool): show a progress bar (default True).
-        on_nonfinite (str): what to do with a real step whose *raw* observation (before any
-            angle conversion), action or reward is NaN/inf: ``"raise"`` (default) stops with a
-            :class:`~torchrl_mbrl.checks.NonFiniteError` naming the env id, the env step
-            (counted from 0 over the run) and the field; ``"drop"`` ends the rollout at the
-            last good state (the bad step is not stored) and counts it in the row's
-            ``nonfinite_dropped``. A non-finite reset observation always raises.
+        out_dir (str or Path, optional): run directory: ``config.json`` (the config's dict),
+            ``progress.csv`` / ``.json``, ``learning_curve.png``, and ``agent.pt`` with
+            ``summary.json`` after every trial (trial 0 included); nothing is written without
+            it. Every file is written atomically, and the directory's writability is checked
+            before every trial. ``PILCO.load(out_dir)`` resumes the run.
+        setup (PILCOSetup, optional): overrides the built-in setup of the id.
+        **overrides: :class:`PILCOConfig` fields (``num_basis=10``, ``opt_iters=5``, ...);
+            an unknown name raises ``TypeError`` naming the closest one. ``controller`` also
+            takes a controller module (``moment_match`` and ``forward`` over the augmented
+            state); the config then records its class name, and :meth:`load` needs the
+            module again (``PILCO.load(path, controller=MyController(...))``).
+
+    A real step whose *raw* observation (before any angle conversion), action or reward is
+    NaN/inf stops the run with a :class:`~torchrl_mbrl.checks.NonFiniteError` naming the env
+    id, the env step and the field (``on_nonfinite="raise"``), or ends the rollout at the last
+    good state and counts it in the row's ``nonfinite_dropped`` (``"drop"``). A non-finite
+    reset observation always raises.
 
     Examples:
         >>> agent = PILCO("mbrl/CartPoleSwingUp-v0", seed=0, num_basis=10, opt_iters=2,
         ...               progress=False)
-        >>> rows = agent.learn(1)  # the random rollout (trial 0), then one PILCO trial
-        >>> [(r["trial"], r["env_steps"]) for r in rows]
+        >>> agent.learn(1) is agent  # the random rollout (trial 0), then one PILCO trial
+        True
+        >>> [(r["trial"], r["env_steps"]) for r in agent.history]
         [(0, 40), (1, 80)]
-        >>> {"return", "success", "predicted_cost", "realised_cost"} <= set(rows[-1])
+        >>> {"return", "success", "predicted_cost", "realised_cost"} <= set(agent.history[-1])
         True
     """
+
+    algo_name: ClassVar[str] = "pilco"
+    checkpoint_name: ClassVar[str] = "agent.pt"
+    budget_unit: ClassVar[str] = "trials"
 
     def __init__(
         self,
         env: str | gym.Env,
+        config: PILCOConfig | None = None,
         *,
         seed: int | None = None,
-        setup: PILCOSetup | None = None,
-        controller: str | torch.nn.Module = "rbf",
-        num_basis: int = 50,
-        squash: str = "sin3",
-        horizon: int | None = None,
-        num_random_rollouts: int = 1,
-        optimizer: str = "lbfgs",
-        opt_iters: int = 100,
-        opt_restarts: int = 0,
-        lr: float = 0.01,
-        max_inducing: int | None = 300,
-        gp_kwargs: dict[str, Any] | None = None,
         device: str | torch.device = "cpu",
         out_dir: str | os.PathLike[str] | None = None,
-        progress: bool = True,
-        on_nonfinite: OnNonFinite = "raise",
+        setup: PILCOSetup | None = None,
+        **overrides: Any,
     ) -> None:
-        if on_nonfinite not in ("raise", "drop"):
-            raise ValueError(f"on_nonfinite must be 'raise' or 'drop', got {on_nonfinite!r}.")
-        self.on_nonfinite: OnNonFinite = on_nonfinite
-        if isinstance(env, str):
-            env_id = env
-            self.setup = setup if setup is not None else get_setup(env_id)
-            self.env = self.setup.make(seed)
-        else:
-            env_id = env.spec.id if env.spec is not None else type(env.unwrapped).__name__
-            self.setup = setup if setup is not None else get_setup(env_id)
-            self.env = env
-            if seed is not None:
-                self.env.reset(seed=seed)  # seed the first reset here, then continue the stream
-                self.env.action_space.seed(seed)
-        if optimizer not in ("lbfgs", "adam"):
-            raise ValueError(f"optimizer must be 'lbfgs' or 'adam', got {optimizer!r}.")
-        if num_random_rollouts < 1:
+        env_id = env if isinstance(env, str) else (
+            env.spec.id if env.spec is not None else type(env.unwrapped).__name__
+        )
+        module = overrides.pop("controller", None)
+        if isinstance(module, str):
+            overrides["controller"], module = module, None
+        elif module is not None and not isinstance(module, torch.nn.Module):
+            raise ValueError(
+                f"controller must be 'rbf', 'linear' or an nn.Module, got {module!r}."
+            )
+        base = PILCOConfig.for_env(env_id) if config is None else config
+        if not isinstance(base, PILCOConfig):
+            raise TypeError(f"config must be a PILCOConfig, got {type(base).__name__}.")
+        if module is not None:
+            overrides["controller"] = type(module).__qualname__
+        self.config: PILCOConfig = base.replace(**overrides)
+        cfg = self.config
+        if module is None and cfg.controller not in ("rbf", "linear"):
+            raise ValueError(
+                f"controller must be 'rbf', 'linear' or an nn.Module, got {cfg.controller!r}"
+                " (a config naming a custom controller class needs the module: pass "
+                "controller=<module>)."
+            )
+        if cfg.num_random_rollouts < 1:
             raise ValueError("num_random_rollouts must be >= 1 (the GP needs data).")
+        if cfg.trials < 0:
+            raise ValueError(f"trials must be >= 0, got {cfg.trials}.")
+        self.on_nonfinite: OnNonFinite = cfg.on_nonfinite
+        self.env_id = env_id
+        self.seed = seed
+        self._seeds = spawn_seeds(seed, SEED_STREAMS)
+        self.setup = setup if setup is not None else get_setup(env_id)
+        # The first rollout seeds the first reset; the env's own stream continues from there.
+        self.env = self.setup.make(None) if isinstance(env, str) else env
+        self._env_seed_pending: int | None = self._seeds["env"]
         space = self.env.action_space
         if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
             raise ValueError(
@@ -161,45 +233,59 @@ class PILCO:
             )
         if not (np.isfinite(space.low).all() and np.isfinite(space.high).all()):
             raise ValueError("PILCO's squashed controllers need finite action bounds.")
-        self.env_id = env_id
-        self.seed = seed
+        if self._seeds["action_space"] is not None:
+            space.seed(self._seeds["action_space"])
         self.device = torch.device(device)
-        self.horizon = int(horizon if horizon is not None else self.setup.episode_steps)
-        self.num_random_rollouts = int(num_random_rollouts)
-        self.optimizer, self.opt_iters = optimizer, int(opt_iters)
-        self.opt_restarts, self.lr = int(opt_restarts), float(lr)
-        self.progress = bool(progress)
+        self.horizon = int(cfg.horizon if cfg.horizon is not None else self.setup.episode_steps)
         self.state_dim = self.setup.state_dim
         self.angle_dims = tuple(self.setup.angle_dims)
         self.action_dim = int(space.shape[0])
         self.p_idx = augmented_input_indices(self.state_dim, self.angle_dims)
         self.ctrl_in = len(self.p_idx)
-        self._rng = np.random.default_rng(seed)
+        self._rng = np.random.default_rng(self._seeds["random_actions"])
+        self._restart_generator = torch.Generator()
+        if self._seeds["restarts"] is None:
+            self._restart_generator.seed()
+        else:
+            self._restart_generator.manual_seed(self._seeds["restarts"])
         self.cost = self.setup.cost.to(self.device)
         self.init_mean, self.init_cov = self.setup.init_gaussian(F64, self.device)
-        self.config: dict[str, Any] = {
-            "algo": "pilco", "env_id": env_id, "seed": seed, "controller": str(controller),
-            "num_basis": num_basis, "squash": squash, "horizon": self.horizon,
-            "num_random_rollouts": num_random_rollouts, "optimizer": optimizer,
-            "opt_iters": opt_iters, "opt_restarts": opt_restarts, "lr": lr,
-            "max_inducing": max_inducing, "gp_kwargs": gp_kwargs or {}, "device": str(device),
-            "on_nonfinite": on_nonfinite, "setup_notes": self.setup.notes,
-        }
-        self.controller = self._make_controller(controller, num_basis, squash)
+        self.controller = self._make_controller(
+            module if module is not None else cfg.controller, cfg.num_basis, cfg.squash
+        )
         self.gp = GPDynamics(
-            max_inducing=max_inducing, device=self.device, seed=seed, **(gp_kwargs or {})
+            max_inducing=cfg.max_inducing, device=self.device, seed=self._seeds["gp"],
+            **cfg.gp_kwargs,
         )
         self.inputs: list[np.ndarray] = []  # per rollout [T, P + A]
         self.targets: list[np.ndarray] = []  # per rollout [T, D]
-        self.rows: list[dict[str, Any]] = []
         self.trial = 0
         self.env_steps = 0
-        self.logger = (
-            RunLogger(out_dir, config=self.config, x_key="trial", y_key="return",
-                      title=f"PILCO on {env_id}")
-            if out_dir is not None else None
-        )
-        self._start = time.perf_counter()
+        self._clock(None)
+        self._open_run_dir(out_dir, cfg.to_dict(), title=f"PILCO on {env_id}", x_key="trial")
+
+    def _clock(self, last: dict[str, Any] | None) -> None:
+        # wall/cpu time of the run continue from the last row of a resumed run
+        last = last or {}
+        self._wall0 = time.perf_counter() - float(last.get("wall_time_s") or 0.0)
+        self._cpu0 = time.process_time() - float(last.get("cpu_time_s") or 0.0)
+
+    @property
+    def budget_done(self) -> int:
+        """PILCO trials run so far (the random rollouts of trial 0 not counted)."""
+        return self.trial
+
+    @property
+    def rows(self) -> list[dict[str, Any]]:
+        """Deprecated alias of :attr:`history` (removed in the next release)."""
+        warnings.warn("PILCO.rows is deprecated; use PILCO.history", DeprecationWarning,
+                      stacklevel=2)
+        return self.history
+
+    @property
+    def succeeded(self) -> bool:
+        """Whether a PILCO trial (not the random rollouts) has succeeded."""
+        return any(r.get("success") is True and r.get("policy") == "pilco" for r in self.history)
 
     # ------------------------------------------------------------------ building blocks
     def _make_controller(
@@ -212,7 +298,7 @@ class PILCO:
         if controller == "linear":
             return LinearController(
                 self.ctrl_in, self.action_dim, action_low=low, action_high=high, squash=squash,
-                seed=self.seed, device=self.device,
+                seed=self._seeds["controller"], device=self.device,
             )
         if controller == "rbf":
             # Pseudo-inputs start around the start state's augmented distribution (as PILCO).
@@ -221,7 +307,8 @@ class PILCO:
             spread = torch.diagonal(sz)[self.p_idx].sqrt().clamp_min(0.05)
             return RBFController(
                 self.ctrl_in, self.action_dim, num_basis, action_low=low, action_high=high,
-                squash=squash, center=center, spread=spread, seed=self.seed, device=self.device,
+                squash=squash, center=center, spread=spread, seed=self._seeds["controller"],
+                device=self.device,
             )
         raise ValueError(f"controller must be 'rbf', 'linear' or an nn.Module, got {controller!r}.")
 
@@ -252,7 +339,8 @@ class PILCO:
             ``nonfinite_dropped`` (0 or 1: the step that ended the rollout early).
         """
         space = self.env.action_space
-        obs, info = self.env.reset()
+        obs, info = self.env.reset(seed=self._env_seed_pending)  # seeds the first reset only
+        self._env_seed_pending = None
         # The raw observation is checked: the state conversion (arctan2 of cos/sin) would
         # turn an inf into a finite, wrong angle.
         check_transition(env_id=self.env_id, step=self.env_steps, obs=obs)
@@ -402,15 +490,15 @@ class PILCO:
             loss.backward()
             return loss
 
-        if self.optimizer == "lbfgs":
+        if self.config.optimizer == "lbfgs":
             lbfgs = torch.optim.LBFGS(
-                params, lr=1.0, max_iter=self.opt_iters, line_search_fn="strong_wolfe",
+                params, lr=1.0, max_iter=self.config.opt_iters, line_search_fn="strong_wolfe",
                 tolerance_grad=1e-7, tolerance_change=1e-9, history_size=50,
             )
             lbfgs.step(lambda: loss_and_grad(lbfgs))
         else:
-            adam = torch.optim.Adam(params, lr=self.lr)
-            for _ in range(self.opt_iters):
+            adam = torch.optim.Adam(params, lr=self.config.lr)
+            for _ in range(self.config.opt_iters):
                 loss_and_grad(adam)
                 adam.step()
 
@@ -424,10 +512,8 @@ class PILCO:
         except (RuntimeError, NonFiniteError):  # the previous policy fails under the new GP
             best = math.inf
         initial = best
-        gen = torch.Generator().manual_seed(
-            (0 if self.seed is None else int(self.seed)) * 1000 + self.trial
-        )
-        for attempt in range(1 + self.opt_restarts):
+        gen = self._restart_generator
+        for attempt in range(1 + self.config.opt_restarts):
             if attempt > 0:  # restart from the best parameters, perturbed
                 self.controller.load_state_dict(best_state)
                 with torch.no_grad():
@@ -459,31 +545,40 @@ class PILCO:
 
     # ------------------------------------------------------------------ main loop
     def _log(self, row: dict[str, Any]) -> None:
-        row.setdefault("wall_time_s", round(time.perf_counter() - self._start, 3))
-        self.rows.append(row)
-        if self.logger is not None:
-            self.logger.log(row)
-            self.logger.plot(band=("predicted_cost_low", "predicted_cost_high"),
-                             extra=("realised_cost", "predicted_cost"))
+        row["wall_time_s"] = round(time.perf_counter() - self._wall0, 3)
+        row["cpu_time_s"] = round(time.process_time() - self._cpu0, 3)
+        self._log_row(row, band=("predicted_cost_low", "predicted_cost_high"),
+                      extra=("realised_cost", "predicted_cost"))
+        self.write_checkpoint()
 
-    def learn(self, num_trials: int, *, stop_on_success: bool = False) -> list[dict[str, Any]]:
-        """Random rollout(s) (first call only), then ``num_trials`` PILCO trials.
+    def learn(self, num_trials: int | None = None, *, stop_on_success: bool | None = None) -> PILCO:
+        """Random rollout(s) (first call only: trial 0), then ``num_trials`` PILCO trials.
+
+        Each row (:attr:`history`) is checkpointed with the run directory (``agent.pt``,
+        ``summary.json``) as soon as it is logged.
 
         Args:
-            num_trials (int): policy-search trials (each: fit GP, optimise policy, one rollout).
-            stop_on_success (bool): stop after the first successful trial.
+            num_trials (int, optional): policy-search trials (each: fit the GP, optimise
+                the policy, one rollout); default ``config.trials``.
+
+        Keyword Args:
+            stop_on_success (bool, optional): stop after the first successful trial
+                (default ``config.stop_on_success``); once a trial succeeded, a further
+                ``learn`` with it runs nothing (a resumed, finished run stays finished).
 
         Returns:
-            list of dict: one row per trial (trial 0 = the random rollouts) with ``trial``,
+            PILCO: ``self``. The rows (trial 0 = the random rollouts) have ``trial``,
             ``env_steps``, ``return``, ``success``, ``predicted_cost`` (``J`` before the
             rollout) with ``predicted_cost_low/high`` (``J`` -/+ the summed per-step cost
             std), ``realised_cost``, GP fit numbers (``gp_neg_mll``, ``gp_train_rmse_ratio``,
-            ``gp_test_rmse_ratio`` and ``gp_test_nll`` on the trial's new data), ``fit_seconds``,
-            ``opt_seconds`` and ``wall_time_s``.
+            ``gp_test_rmse_ratio`` and ``gp_test_nll`` on the trial's new data),
+            ``fit_seconds``, ``opt_seconds``, ``wall_time_s`` and ``cpu_time_s``.
         """
+        n = self.config.trials if num_trials is None else int(num_trials)
+        stop = self.config.stop_on_success if stop_on_success is None else bool(stop_on_success)
         if not self.inputs:
             dropped = 0
-            for _ in range(self.num_random_rollouts):
+            for _ in range(self.config.num_random_rollouts):
                 ep = self.rollout(random=True)
                 dropped += ep["nonfinite_dropped"]
                 self.add_rollout(ep)
@@ -494,11 +589,10 @@ class PILCO:
             if self.on_nonfinite == "drop":
                 row0["nonfinite_dropped"] = dropped
             self._log(row0)
-            if self.logger is not None:
-                self.save(self.logger.out_dir / "pilco.pt")
+        if stop and self.succeeded:
+            return self
         bar = (self.logger.progress if self.logger is not None else _tqdm)(
-            range(num_trials), total=num_trials, desc=f"PILCO {self.env_id}",
-            disable=not self.progress,
+            range(n), total=n, desc=f"PILCO {self.env_id}", disable=not self.config.progress,
         )
         for _ in bar:
             if self.logger is not None:
@@ -508,7 +602,6 @@ class PILCO:
             opt = self.optimise_policy()
             with torch.no_grad():
                 _, covs, c_mean, c_var = self.predict_trajectory()
-                action_std = None
             predicted = float(c_mean.sum())
             spread = float(c_var.sqrt().sum())
             ep = self.rollout()
@@ -533,72 +626,132 @@ class PILCO:
             if hasattr(bar, "set_postfix"):
                 bar.set_postfix(ret=f"{ep['return']:.2f}", J=f"{predicted:.2f}",
                                 ok=ep["success"])
-            if self.logger is not None:
-                self.save(self.logger.out_dir / "pilco.pt")
-            if stop_on_success and ep["success"]:
+            if stop and ep["success"]:
                 break
-        return self.rows
+        return self
+
+    def summary(self) -> dict[str, Any]:
+        """``summary.json``: the shared headline numbers plus the first successful trial."""
+        first = next((r["trial"] for r in self.history
+                      if r.get("success") is True and r.get("policy") == "pilco"), None)
+        return {**super().summary(), "first_success_trial": first,
+                "setup_notes": self.setup.notes}
 
     # ------------------------------------------------------------------ save / load
-    def save(self, path: str | os.PathLike[str]) -> Path:
-        """Save the GP's data and hyperparameters, the controller and the rows to ``path``.
+    def _rng_state(self) -> dict[str, Any]:
+        """Every generator the run draws from (restored by :meth:`load`)."""
+        return {
+            "env_np_random": self.env.unwrapped.np_random.bit_generator.state,
+            "action_space": self.env.action_space.np_random.bit_generator.state,
+            "env_seed_pending": self._env_seed_pending,
+            "random_actions": self._rng.bit_generator.state,
+            "gp": self.gp._generator.get_state(),
+            "restarts": self._restart_generator.get_state(),
+        }
 
-        Arrays are stored as tensors and the rest as plain containers, written atomically
-        with :func:`torchrl_mbrl.io.save_checkpoint`, so :meth:`load` reads the file with
-        ``torch.load(..., weights_only=True)`` and a failing write keeps the previous file.
+    def _set_rng_state(self, state: dict[str, Any]) -> None:
+        self.env.unwrapped.np_random.bit_generator.state = state["env_np_random"]
+        self.env.action_space.np_random.bit_generator.state = state["action_space"]
+        self._env_seed_pending = state["env_seed_pending"]
+        self._rng.bit_generator.state = state["random_actions"]
+        self.gp._generator.set_state(state["gp"])
+        self._restart_generator.set_state(state["restarts"])
+
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """Save everything the run needs to continue as the same run to ``path``.
+
+        The config's dict, env id and seed, the GP's data and hyperparameters, the
+        controller, the rows, the counters and every generator state (the env's
+        ``np_random`` and action space, the random actions, the GP's subset draws, the
+        restarts). Arrays are stored as tensors and the rest as plain containers, written
+        atomically with :func:`torchrl_mbrl.io.save_checkpoint`, so :meth:`load` reads the
+        file with ``torch.load(..., weights_only=True)`` and a failing write keeps the
+        previous file.
         """
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         state = {
-            "config": _plain(self.config),
-            "controller_class": type(self.controller).__name__,
+            "config": self.config.to_dict(), "env_id": self.env_id, "seed": self.seed,
+            "controller_class": type(self.controller).__qualname__,
             "controller": self.controller.state_dict(),
             "gp": self.gp.get_state() if self.gp.is_fitted else None,
             "inputs": _plain(self.inputs), "targets": _plain(self.targets),
-            "rows": _plain(self.rows), "trial": self.trial, "env_steps": self.env_steps,
+            "rows": _plain(self.history), "trial": self.trial, "env_steps": self.env_steps,
+            "rng": self._rng_state(),
         }
         return save_checkpoint(state, path, kind="pilco")
 
     @classmethod
     def load(
-        cls, path: str | os.PathLike[str], env: str | gym.Env | None = None, **kwargs: Any
+        cls,
+        path: str | os.PathLike[str],
+        env: str | gym.Env | None = None,
+        *,
+        device: str | torch.device | None = None,
+        out_dir: str | os.PathLike[str] | None = None,
+        setup: PILCOSetup | None = None,
+        controller: torch.nn.Module | None = None,
+        **overrides: Any,
     ) -> PILCO:
-        """Rebuild a trainer from :meth:`save` (``env`` defaults to the saved env id).
+        """Rebuild a trainer from :meth:`save` or a run directory (``env``: the saved id).
 
-        ``kwargs`` override the saved constructor arguments (e.g. ``out_dir``, ``device``).
+        A run directory's checkpoint (``agent.pt``) resumes the run: the agent keeps writing
+        to that directory, and ``learn`` continues with every generator where the
+        checkpoint left it, so the run ends as an uninterrupted one would (bitwise on CPU).
+        A file gives an agent without a run directory unless ``out_dir`` is passed.
+
+        Args:
+            path: a run directory or a checkpoint file.
+            env: the env (id or instance; default: the saved env id, freshly made).
+
+        Keyword Args:
+            device: default CPU.
+            out_dir: where the loaded agent writes (default: the run directory ``path``).
+            setup: the :class:`PILCOSetup` of a custom env.
+            controller: the controller module of a run that used a custom one (its saved
+                parameters are loaded into it).
+            **overrides: config fields that change how the run continues (``progress``,
+                ``trials``, ``stop_on_success``, ...).
+
         The file is read with ``torch.load(..., weights_only=True)``: it cannot run code.
 
         Raises:
             CheckpointError: a truncated/corrupt file, one that would need unpickling
                 arbitrary objects (files from before 0.1.0 held numpy arrays: re-create them),
                 another algorithm's file (the message names its loader), or one that lacks
-                what this version needs.
+                what this version needs (files from before the config, 0.2: re-create them).
         """
+        file = cls.checkpoint_file(path)
         state = load_checkpoint(
-            path, kind="pilco", loader="PILCO.load",
-            required=("config", "controller", "gp", "inputs", "targets"),
+            file, kind="pilco", loader="PILCO.load",
+            required=("config", "env_id", "controller", "gp", "inputs", "targets", "rng"),
         )
-        cfg = dict(state["config"])
-        env = cfg["env_id"] if env is None else env
-        ctrl = cfg["controller"] if cfg["controller"] in ("rbf", "linear") else "rbf"
-        args = {
-            "seed": cfg["seed"], "controller": ctrl, "num_basis": cfg["num_basis"],
-            "squash": cfg["squash"], "horizon": cfg["horizon"],
-            "num_random_rollouts": cfg["num_random_rollouts"], "optimizer": cfg["optimizer"],
-            "opt_iters": cfg["opt_iters"], "opt_restarts": cfg["opt_restarts"], "lr": cfg["lr"],
-            "max_inducing": cfg["max_inducing"], "gp_kwargs": cfg["gp_kwargs"],
-            "device": cfg["device"], "on_nonfinite": cfg.get("on_nonfinite", "raise"),
-        }
-        args.update(kwargs)
-        agent = cls(env, **args)
+        if out_dir is None and Path(path).is_dir():
+            out_dir = path
+        config = PILCOConfig.from_dict(state["config"]).replace(**overrides)
+        if config.controller not in ("rbf", "linear") and controller is None:
+            raise ValueError(
+                f"{file} was trained with a custom controller ({config.controller}): pass one "
+                "of that class as PILCO.load(..., controller=...)."
+            )
+        kwargs: dict[str, Any] = {} if controller is None else {"controller": controller}
+        agent = cls(
+            state["env_id"] if env is None else env, config, seed=state["seed"],
+            device="cpu" if device is None else device, setup=setup, **kwargs,
+        )
+        agent.config = config  # keep the saved controller name (a module passed is renamed)
         agent.controller.load_state_dict(state["controller"])
         if state["gp"] is not None:
             agent.gp.load_state({k: (None if v is None else v.to(agent.device))
                                  for k, v in state["gp"].items()})
         agent.inputs = [np.asarray(t.numpy()) for t in state["inputs"]]
         agent.targets = [np.asarray(t.numpy()) for t in state["targets"]]
-        agent.rows, agent.trial = [dict(r) for r in state["rows"]], int(state["trial"])
-        agent.env_steps = int(state["env_steps"])
+        agent.trial, agent.env_steps = int(state["trial"]), int(state["env_steps"])
+        agent._set_rng_state(state["rng"])
+        rows = [dict(r) for r in state["rows"]]
+        agent._open_run_dir(out_dir, config.to_dict(), title=f"PILCO on {agent.env_id}",
+                            x_key="trial", rows=rows)
+        agent._clock(rows[-1] if rows else None)
         return agent
 
 
@@ -606,3 +759,50 @@ def _tqdm(iterable: Sequence[int], **kwargs: Any):
     from tqdm.auto import tqdm
 
     return tqdm(iterable, dynamic_ncols=True, **kwargs)
+
+
+# ---------------------------------------------------------------------- CLI
+def _report(agent: PILCO) -> None:
+    print("trial  env_steps  return  success  predicted_cost  realised_cost")
+    for r in agent.history:
+        pred = r.get("predicted_cost")
+        pred_s = "-" if pred is None else f"{pred:.2f}"
+        print(f"{r['trial']:5d}  {r['env_steps']:9d}  {r['return']:6.2f}  "
+              f"{r.get('success')!s:7}  {pred_s:>14}  {r['realised_cost']:13.2f}")
+
+
+def cli_main(argv: Sequence[str] | None = None) -> int:
+    """``mbrl train pilco``: parse ``argv``, train (or resume), print the rows; exit code 0.
+
+    Flags: ``--env --seed --out --device --threads --resume`` plus one per
+    :class:`PILCOConfig` field (``--trials``, ``--opt-iters``, ``--stop-on-success``, ...);
+    the env id's preset is the starting point. Default ``--out``:
+    ``runs/pilco/<env>-s<seed>``.
+
+    Examples:
+        >>> import tempfile
+        >>> cli_main(["--env", "Pendulum-v1", "--trials", "1", "--opt-iters", "1",
+        ...           "--num-basis", "5", "--no-progress", "--threads", "0",
+        ...           "--out", tempfile.mkdtemp()])  # doctest: +ELLIPSIS
+        trial ...
+        0
+    """
+
+    def build(args: argparse.Namespace, config: PILCOConfig, out: Path) -> PILCO:
+        if config.trials < 1:
+            raise SystemExit("--trials must be >= 1")
+        return PILCO(args.env, config, seed=args.seed, device=args.device or "cpu",
+                     out_dir=out)
+
+    def resume(args: argparse.Namespace, run_dir: Path) -> PILCO:
+        extra = {} if args.progress is None else {"progress": args.progress}
+        if args.stop_on_success is not None:
+            extra["stop_on_success"] = args.stop_on_success
+        return PILCO.load(run_dir, device=args.device, **extra)
+
+    return train_cli(
+        argv, prog="mbrl train pilco",
+        description="PILCO: GP dynamics, analytic moment matching, gradient policy search.",
+        config_cls=PILCOConfig, default_env=DEFAULT_ENV, budget_field="trials",
+        build=build, resume=resume, report=_report,
+    )

@@ -1,46 +1,34 @@
 """PILCO on the cart-pole swing-up (``mbrl/CartPoleSwingUp-v0``), as in Deisenroth & Rasmussen 2011.
 
-One random rollout, then per trial: fit the GP on the state increments, optimise the RBF
-policy (50 basis functions, PILCO's sin^3 squashing to +-10 N) by L-BFGS on the analytic
-expected saturating cost of the pole-tip distance over 40 steps (4 s), run it once.
+The Python API in four steps: build the agent from the env id's preset
+(``PILCOConfig.preset("mbrl/CartPoleSwingUp-v0")``: 50 RBF basis functions squashed by PILCO's
+sin^3 to +-10 N, 50 L-BFGS iterations per trial on the analytic expected cost over 40 steps),
+``learn`` until the first success, read ``history``, and load the run directory back.
+``mbrl train pilco --stop-on-success`` builds the same agent from the command line.
 
-Usage::
+Usage (about 10 minutes on one core)::
 
-    OMP_NUM_THREADS=1 python examples/pilco_cartpole_swingup.py --trials 10 --seed 0 \
-        --out runs/pilco_cartpole
-
-(equivalently: ``mbrl train pilco --env mbrl/CartPoleSwingUp-v0 --trials 10 --seed 0 --out ...``).
-The run directory gets ``progress.csv``/``.json`` (one row per trial), ``learning_curve.png``
-(return, with predicted and realised cost) and ``pilco.pt`` (GP data, hyperparameters and
-controller; ``PILCO.load(path)`` restores it).
+    python examples/pilco_cartpole_swingup.py
 """
 
 from __future__ import annotations
 
-import argparse
-
 import torch
 
-from torchrl_mbrl.pilco import PILCO
+from torchrl_mbrl.pilco import PILCO, PILCOConfig
 
+torch.set_num_threads(1)  # the moment-matching ops are small: threads only add overhead
+config = PILCOConfig.preset("mbrl/CartPoleSwingUp-v0").replace(trials=10, stop_on_success=True)
+agent = PILCO("mbrl/CartPoleSwingUp-v0", config, seed=0, out_dir="runs/pilco_cartpole")
+agent.learn()  # trial 0 (a random rollout), then up to config.trials PILCO trials
 
-def main() -> None:
-    p = argparse.ArgumentParser(description="PILCO on mbrl/CartPoleSwingUp-v0")
-    p.add_argument("--trials", type=int, default=10)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--opt-iters", type=int, default=50)
-    p.add_argument("--out", default="runs/pilco_cartpole")
-    args = p.parse_args()
-    torch.set_num_threads(1)  # the moment-matching ops are small: threads only add overhead
-    agent = PILCO("mbrl/CartPoleSwingUp-v0", seed=args.seed, opt_iters=args.opt_iters,
-                  out_dir=args.out)
-    rows = agent.learn(args.trials, stop_on_success=True)
-    for r in rows:
-        print(f"trial {r['trial']:2d}: return {r['return']:6.2f}  success {r['success']}  "
-              f"realised cost {r['realised_cost']:5.2f}  predicted {r.get('predicted_cost')}")
-    first = next((r["trial"] for r in rows if r["success"]), None)
-    print(f"first success: trial {first}" if first else "no success within the trial budget")
+for r in agent.history:
+    print(f"trial {r['trial']:2d}: return {r['return']:6.2f}  success {r.get('success')}  "
+          f"realised cost {r['realised_cost']:5.2f}  predicted {r.get('predicted_cost')}")
+first = next((r["trial"] for r in agent.history[1:] if r.get("success")), None)
+print(f"first success: trial {first}" if first else "no success within the trial budget")
 
-
-if __name__ == "__main__":
-    main()
+# The run directory holds config.json, progress.csv/.json, learning_curve.png, summary.json
+# and agent.pt; loading it continues the same run (here: it is finished, learn adds nothing).
+again = PILCO.load("runs/pilco_cartpole")
+assert again.history == agent.history and again.trial == agent.trial

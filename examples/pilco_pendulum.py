@@ -2,40 +2,33 @@
 
 ``Pendulum-v1``'s own reset starts at a uniformly random angle; PILCO's setup for it
 (:class:`torchrl_mbrl.pilco.PendulumSwingUp`) starts hanging down with small noise and holds
-each action for two env steps (0.1 s), 40 control steps per trial. The policy is PILCO's RBF
-network; the cost is the saturating cost of the pendulum tip's distance from upright. Returns
-are the env's own rewards (about -700 for random actions over the 80 env steps).
+each action for two env steps (0.1 s), 40 control steps per trial. ``PILCO("Pendulum-v1")``
+uses the id's preset (30 L-BFGS iterations per trial); keyword arguments override single
+config fields. Returns are the env's own rewards (about -700 for random actions).
 
-Usage::
+This script trains without a run directory, then saves the agent to a file and shows that
+the loaded agent acts the same.
 
-    OMP_NUM_THREADS=1 python examples/pilco_pendulum.py --trials 6 --seed 0 \
-        --out runs/pilco_pendulum
+Usage (a few minutes on one core)::
+
+    python examples/pilco_pendulum.py
 """
 
 from __future__ import annotations
 
-import argparse
-
+import numpy as np
 import torch
 
 from torchrl_mbrl.pilco import PILCO
 
+torch.set_num_threads(1)
+agent = PILCO("Pendulum-v1", seed=0, num_basis=20, trials=6).learn()
+for r in agent.history:
+    print(f"trial {r['trial']:2d}: return {r['return']:8.1f}  success {r.get('success')}  "
+          f"realised cost {r['realised_cost']:5.2f}  predicted {r.get('predicted_cost')}")
 
-def main() -> None:
-    p = argparse.ArgumentParser(description="PILCO on the Pendulum-v1 swing-up")
-    p.add_argument("--trials", type=int, default=6)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--opt-iters", type=int, default=30)
-    p.add_argument("--num-basis", type=int, default=20)
-    p.add_argument("--out", default="runs/pilco_pendulum")
-    args = p.parse_args()
-    torch.set_num_threads(1)
-    agent = PILCO("Pendulum-v1", seed=args.seed, opt_iters=args.opt_iters,
-                  num_basis=args.num_basis, out_dir=args.out)
-    for r in agent.learn(args.trials):
-        print(f"trial {r['trial']:2d}: return {r['return']:8.1f}  success {r['success']}  "
-              f"realised cost {r['realised_cost']:5.2f}  predicted {r.get('predicted_cost')}")
-
-
-if __name__ == "__main__":
-    main()
+path = agent.save("pilco_pendulum.pt")  # GP data and hyperparameters, controller, rows, RNGs
+loaded = PILCO.load(path)
+obs, _ = agent.env.reset(seed=1)
+assert np.array_equal(loaded.act(obs), agent.act(obs))
+print(f"saved to {path}; config {loaded.config.to_dict()}")

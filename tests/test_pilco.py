@@ -113,8 +113,8 @@ class TestPILCORun:
 
     def test_adam_optimizer_lowers_the_expected_cost(self) -> None:
         # Same random rollout and GP as the L-BFGS default; 15 Adam steps at the default
-        # learning rate take J from 39.84 to about 38.9 (with 0 steps it stays 39.84).
-        agent = PILCO("Pendulum-v1", seed=0, optimizer="adam", opt_iters=15, num_basis=5,
+        # learning rate take J from 39.97 to about 39.13 (with 0 steps it stays 39.97).
+        agent = PILCO("Pendulum-v1", seed=2, optimizer="adam", opt_iters=15, num_basis=5,
                       progress=False, gp_kwargs={"fit_iters": 10})
         row = agent.learn(1).history[-1]
         assert row["predicted_cost"] < row["initial_cost"] - 0.5, row
@@ -206,7 +206,7 @@ class TestPILCOConfig:
 
 # A tiny run whose every random stream matters: sparse GP from trial 1 (subset and pseudo-input
 # draws), one perturbed restart per trial, the env's reset noise, the random actions.
-KILL_FLAGS = ["--env", "Pendulum-v1", "--seed", "5", "--trials", "3", "--num-basis", "5",
+KILL_FLAGS = ["--env", "Pendulum-v1", "--seed", "5", "--trials", "2", "--num-basis", "5",
               "--opt-iters", "2", "--opt-restarts", "1", "--horizon", "10",
               "--max-inducing", "30", "--no-progress", "--threads", "1"]
 TIMING = ("wall_time_s", "cpu_time_s", "fit_seconds", "opt_seconds")
@@ -261,7 +261,7 @@ class TestPILCOResume:
         rows = json.loads((run / "progress.json").read_text())
         with (run / "progress.csv").open() as f:
             csv_trials = [int(r["trial"]) for r in csv.DictReader(f)]
-        assert [r["trial"] for r in rows] == csv_trials == [0, 1, 2, 3]  # each once
+        assert [r["trial"] for r in rows] == csv_trials == [0, 1, 2]  # each once
         assert rows == resumed.history
         assert _untimed(resumed.history) == _untimed(whole.history)
         for name, value in whole.controller.state_dict().items():

@@ -75,7 +75,8 @@ def build(algo: str, k: int, fault: str, out_dir: Path | None = None, **kwargs: 
 
 
 def learn(agent: Any, n: int = 1) -> Any:
-    return agent.learn(n)
+    out = agent.learn(n)
+    return out.history if out is agent else out  # learn() returns self (SB3 style)
 
 
 def stored_rows(agent: Any) -> int:
@@ -140,7 +141,7 @@ class TestNonFiniteAtCollection:
 
 
 def _checkpoint(algo: str, run: Path) -> Path:
-    return run / ("model.pt" if algo == "pets" else "pilco.pt")
+    return run / ("model.pt" if algo == "pets" else "agent.pt")
 
 
 def _load(algo: str, path: Path) -> Any:
@@ -320,6 +321,7 @@ _SCRIPT = textwrap.dedent(
     for algo in ("pets", "pilco"):
         agent = build(algo, 10**6, "none")
         rows = agent.learn(1)
+        rows = rows.history if rows is agent else rows
         module = agent.model if algo == "pets" else agent.controller
         h = hashlib.sha256()
         for v in module.state_dict().values():

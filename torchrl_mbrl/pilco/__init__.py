@@ -10,12 +10,13 @@ from torchrl_mbrl.pilco.propagation import (
     trig_moments,
 )
 from torchrl_mbrl.pilco.setups import PendulumSwingUp, PILCOSetup, get_setup, register_setup
-from torchrl_mbrl.pilco.trainer import PILCO
+from torchrl_mbrl.pilco.trainer import PILCO, PILCOConfig
 
 __all__ = [
     "PILCO",
     "GPDynamics",
     "LinearController",
+    "PILCOConfig",
     "PILCOSetup",
     "PendulumSwingUp",
     "RBFController",

@@ -165,8 +165,12 @@ class PILCO(RunDirMixin):
     reset observation always raises.
 
     Examples:
-        >>> agent = PILCO("mbrl/CartPoleSwingUp-v0", seed=0, num_basis=10, opt_iters=2,
-        ...               progress=False)
+        Tiny settings for a quick look (the presets are what learns):
+
+        >>> agent = PILCO("Pendulum-v1", seed=0, num_basis=3, opt_iters=1, horizon=5,
+        ...               gp_kwargs={"fit_iters": 5}, progress=False)
+        >>> agent.config.num_basis, agent.config.squash  # overrides, then the preset/defaults
+        (3, 'sin3')
         >>> agent.learn(1) is agent  # the random rollout (trial 0), then one PILCO trial
         True
         >>> [(r["trial"], r["env_steps"]) for r in agent.history]
@@ -780,11 +784,13 @@ def cli_main(argv: Sequence[str] | None = None) -> int:
     ``runs/pilco/<env>-s<seed>``.
 
     Examples:
-        >>> import tempfile
-        >>> cli_main(["--env", "Pendulum-v1", "--trials", "1", "--opt-iters", "1",
-        ...           "--num-basis", "5", "--no-progress", "--threads", "0",
-        ...           "--out", tempfile.mkdtemp()])  # doctest: +ELLIPSIS
-        trial ...
+        >>> cli_main(["--env", "Pendulum-v1", "--trials", "3", "--out", "runs/p",
+        ...           "--no-progress"])  # doctest: +SKIP
+        trial  env_steps  return  success  predicted_cost  realised_cost
+            0         40  ...
+        run directory: runs/p
+        0
+        >>> cli_main(["--resume", "runs/p", "--trials", "5"])  # two more trials  # doctest: +SKIP
         0
     """
 

@@ -801,9 +801,8 @@ def cli_main(argv: Sequence[str] | None = None) -> int:
                      out_dir=out)
 
     def resume(args: argparse.Namespace, run_dir: Path) -> PILCO:
+        # train_cli allows only the budget and --progress/--no-progress with --resume
         extra = {} if args.progress is None else {"progress": args.progress}
-        if args.stop_on_success is not None:
-            extra["stop_on_success"] = args.stop_on_success
         return PILCO.load(run_dir, device=args.device, **extra)
 
     return train_cli(

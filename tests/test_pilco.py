@@ -31,7 +31,8 @@ class TestPILCOLearning:
         if device.type != "cpu":
             pytest.skip("the learning run is timed for CPU; other devices run the small tests")
         # Random actions over the 4 s swing-up return -695 on average, -626 at best (30
-        # episodes); this run's policies improve every trial, to about -430 at trial 4.
+        # episodes). With the single-seed streams before issue 12 this run's policies improved
+        # every trial, to about -430 at trial 4; it passes on the spawn_seeds streams too.
         agent = PILCO("Pendulum-v1", seed=0, num_basis=20, opt_iters=25, progress=False)
         rows = agent.learn(4).history
         best = max(r["return"] for r in rows[1:])

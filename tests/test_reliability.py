@@ -75,8 +75,7 @@ def build(algo: str, k: int, fault: str, out_dir: Path | None = None, **kwargs: 
 
 
 def learn(agent: Any, n: int = 1) -> Any:
-    result = agent.learn(n)  # learn returns the agent (rows in .history) or the rows
-    return getattr(result, "history", result)
+    return agent.learn(n).history  # learn() returns the agent (SB3 style)
 
 
 def stored_rows(agent: Any) -> int:
@@ -141,7 +140,7 @@ class TestNonFiniteAtCollection:
 
 
 def _checkpoint(algo: str, run: Path) -> Path:
-    return run / ("agent.pt" if algo == "pets" else "pilco.pt")
+    return run / "agent.pt"
 
 
 def _load(algo: str, path: Path) -> Any:
@@ -320,8 +319,7 @@ _SCRIPT = textwrap.dedent(
     out = []
     for algo in ("pets", "pilco"):
         agent = build(algo, 10**6, "none")
-        result = agent.learn(1)
-        rows = getattr(result, "history", result)
+        rows = agent.learn(1).history
         module = agent.model if algo == "pets" else agent.controller
         h = hashlib.sha256()
         for v in module.state_dict().values():

@@ -279,6 +279,27 @@ class ModelPool:
             state["dones"],
         )
 
+    def ring_state(self) -> dict[str, Any]:
+        """The pool exactly as stored (ring positions kept, for a resumed run to sample the
+        same rows): ``capacity``, ``pos``, ``full`` and the filled part of each tensor."""
+        n = self.size()
+        state: dict[str, Any] = {"capacity": self.capacity, "pos": self.pos, "full": self.full}
+        for name in ("observations", "next_observations", "actions", "rewards", "dones"):
+            state[name] = _obs_map(lambda t: t[:n].cpu().clone(), getattr(self, name))
+        return state
+
+    def load_ring_state(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`ring_state`'s output."""
+        self._allocate(int(state["capacity"]))
+        n = int(state["capacity"]) if state["full"] else int(state["pos"])
+        for name in ("observations", "next_observations", "actions", "rewards", "dones"):
+
+            def put(target: th.Tensor, saved: th.Tensor) -> None:
+                target[:n] = saved.to(device=target.device, dtype=target.dtype)
+
+            _obs_map(put, getattr(self, name), state[name])
+        self.pos, self.full = int(state["pos"]), bool(state["full"])
+
     def save(self, path: str | os.PathLike[str]) -> None:
         """Write the pool to ``path`` atomically (tensors only; loads with ``weights_only``)."""
         save_checkpoint(self.state_dict(), path, kind=_POOL_KIND)

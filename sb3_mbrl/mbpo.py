@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import io
 import json
@@ -11,12 +12,13 @@ import numbers
 import os
 import pathlib
 import pickle
+import random
 import time
 import warnings
 import zipfile
 import zlib
-from collections.abc import Callable, Iterable, Mapping
-from typing import Any, TypeVar
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from typing import Any, ClassVar, Literal, TypeVar
 
 import numpy as np
 import torch as th
@@ -31,15 +33,19 @@ from stable_baselines3.sac.policies import SACPolicy
 
 from sb3_mbrl.buffers import MixedReplayBuffer, ModelPool, _obs_map, _take
 from torchrl_mbrl.checks import check_transition, is_finite
+from torchrl_mbrl.config import Config, option, spawn_seeds
+from torchrl_mbrl.experiment import RunDirMixin, train_cli
 from torchrl_mbrl.io import (
     CheckpointError,
     atomic_write,
+    check_writable,
     checkpoint_kind,
     load_checkpoint,
     save_checkpoint,
 )
+from torchrl_mbrl.models.config import EnsembleConfig
 
-__all__ = ["MBPO"]
+__all__ = ["MBPO", "MBPOConfig", "SACOptions", "cli_main"]
 
 _LOG = logging.getLogger(__name__)
 
@@ -63,6 +69,241 @@ _REFUSED = (
     "through model branches). Images (CnnPolicy) and Discrete/MultiDiscrete observations "
     "are not supported; use SB3's SAC for them"
 )
+
+
+@dataclasses.dataclass
+class SACOptions(Config):
+    """SAC's constructor arguments that MBPO's config holds (and ``mbrl train mbpo`` exposes).
+
+    One declaration each: the field is the default of :class:`MBPO`'s SAC parameter of the same
+    name (``gradient_steps`` is MBPO's 20, not SB3's 1), the CLI flag, and the key in
+    ``config.json``. A value given to the constructor (positionally or by name) overrides it.
+
+    Examples:
+        >>> opts = SACOptions().replace(net_arch=(64, 64), target_entropy=-0.05)
+        >>> opts.sac_kwargs()["policy_kwargs"], opts.sac_kwargs()["target_entropy"]
+        ({'net_arch': [64, 64]}, -0.05)
+    """
+
+    learning_rate: float = option(3e-4, help="SAC's learning rate (actor, critics, entropy)")
+    buffer_size: int = option(1_000_000, help="real replay buffer size")
+    learning_starts: int = option(
+        100, help="random-action env steps before SAC's updates and the first model fit"
+    )
+    batch_size: int = option(256, help="SAC minibatch size")
+    tau: float = option(0.005, help="Polyak coefficient of the target critics")
+    gamma: float = option(0.99, help="discount factor")
+    gradient_steps: int = option(
+        20, help="SAC updates per env step (MBPO's update-to-data ratio; SB3's SAC default is 1)"
+    )
+    target_entropy: float | None = option(
+        None, help="SAC's entropy target (None: SB3's 'auto', -dim(action))"
+    )
+    net_arch: tuple[int, ...] | None = option(
+        None, help="actor and critic hidden widths (None: SB3's [256, 256])"
+    )
+    her: bool = option(
+        False, help="HerReplayBuffer ('future' goals) for the real data (needs MultiInputPolicy)"
+    )
+    her_goals: int = option(4, help="HER: relabelled goals per real transition")
+
+    def sac_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments of ``SAC.__init__`` (``policy_kwargs`` only with ``net_arch``,
+        ``replay_buffer_class`` only with ``her``)."""
+        kwargs: dict[str, Any] = {
+            name: getattr(self, name)
+            for name in (
+                "learning_rate", "buffer_size", "learning_starts", "batch_size", "tau", "gamma",
+                "gradient_steps",
+            )
+        }  # fmt: skip
+        kwargs["target_entropy"] = "auto" if self.target_entropy is None else self.target_entropy
+        if self.net_arch is not None:
+            kwargs["policy_kwargs"] = {"net_arch": list(self.net_arch)}
+        if self.her:
+            from stable_baselines3 import HerReplayBuffer
+
+            kwargs["replay_buffer_class"] = HerReplayBuffer
+            kwargs["replay_buffer_kwargs"] = {
+                "n_sampled_goal": self.her_goals,
+                "goal_selection_strategy": "future",
+            }
+        return kwargs
+
+
+#: SAC's parameters whose default lives in :class:`SACOptions` (``None`` in the signature).
+_SAC_CONFIG_ARGS = (
+    "learning_rate", "buffer_size", "learning_starts", "batch_size", "tau", "gamma",
+    "gradient_steps", "target_entropy",
+)  # fmt: skip
+
+
+@dataclasses.dataclass
+class MBPOConfig(Config):
+    """Every default of :class:`MBPO`: its own options, the ensemble's and SAC's.
+
+    ``MBPO(policy, env)`` uses ``MBPOConfig.for_env(env_id)`` (the preset named by the env's id
+    when there is one, else these defaults), as ``mbrl train mbpo --env ID`` does; constructor
+    keywords override single fields by their flat names (``num_members=3``,
+    ``rollout_batch_size=5000``, ``gradient_steps=10``). ``config.json`` of a run directory is
+    :meth:`to_dict`, and :meth:`MBPO.load` rebuilds the agent's config from it.
+
+    Presets (named by env id, each with the measurement behind it):
+
+    - ``InvertedPendulum-v5``: the MBPO paper's InvertedPendulum configuration with [64, 64]
+      SAC nets and a 3 x 200 ensemble capped at 50 epochs per fit;
+    - ``Hopper-v5``: the MBPO authors' Hopper configuration (schedule ``(20, 150, 1, 15)``,
+      5,000 exploration steps) with 20,000 branches per refit and a 50-epoch cap (CPU budget);
+    - ``FetchReach-v4``: ``MultiInputPolicy`` + HER, 1-step branches.
+
+    Examples:
+        >>> cfg = MBPOConfig.for_env("InvertedPendulum-v5")
+        >>> cfg.rollout_schedule, cfg.epoch_length, cfg.sac.gradient_steps
+        ((1,), 250, 10)
+        >>> MBPOConfig().replace(num_members=3).model.num_members
+        3
+        >>> MBPOConfig.from_dict(cfg.to_dict()) == cfg
+        True
+    """
+
+    algo: ClassVar[str] = "mbpo"
+
+    steps: int = option(100_000, help="env steps of a run (mbrl train; learn() without n)")
+    policy: str = option(
+        "MlpPolicy", help="SB3 policy ('MultiInputPolicy' for Dict/goal observations)"
+    )
+    rollout_schedule: tuple[int, ...] = option(
+        (20, 150, 1, 15),
+        help="branch length: one int, or min_epoch max_epoch min_length max_length (linear "
+        "in between; the MBPO authors' Hopper schedule by default)",
+    )
+    epoch_length: int = option(1000, help="env steps per MBPO epoch (one history row each)")
+    model_train_freq: int = option(
+        250, help="refit the model and regenerate the branches every this many env steps"
+    )
+    rollout_batch_size: int = option(100_000, help="branches started per model rollout")
+    real_ratio: float = option(0.05, help="fraction of every SAC minibatch from real data")
+    model_retain_epochs: int = option(1, help="epochs of branches the model pool keeps")
+    rollout_disagreement_threshold: float | None = option(
+        None,
+        help="EXTENSION, not original MBPO (None: off): also stop a branch where the "
+        "ensemble's epistemic/aleatoric variance ratio exceeds this",
+    )
+    small_data_scaling: bool = option(
+        True, help="scale the fit, rollout batch and updates down below 5,000 real transitions"
+    )
+    on_nonfinite: Literal["raise", "drop"] = option(
+        "raise", help="a real transition with NaN/inf stops the run (raise) or is dropped (drop)"
+    )
+    eval_episodes: int = option(
+        5,
+        help="deterministic evaluation episodes per epoch row, on an env built from the env "
+        "id (0, or an env given as an object: the row's return is the mean of the epoch's "
+        "training episodes)",
+    )
+    progress: bool = option(True, help="progress bar (mbrl train; Python learn() keeps SB3's)")
+    model_based: bool = option(
+        True, cli=False,
+        help="False: plain SAC on real data (the baseline, `mbrl train mbpo --algo sac`)",
+    )
+    model: EnsembleConfig = option(default_factory=EnsembleConfig, help="dynamics ensemble")
+    dynamics_kwargs: dict[str, Any] = option(
+        default_factory=dict, cli=False,
+        help="other DynamicsModel keywords (e.g. ensemble_kwargs for the GaussianEnsemble)",
+    )
+    termination_kwargs: dict[str, Any] = option(
+        default_factory=dict, cli=False, help="keywords of the learned TerminationModel"
+    )
+    model_fit_kwargs: dict[str, Any] = option(
+        default_factory=dict, cli=False, help="keywords of DynamicsModel.fit at each refit"
+    )
+    sac: SACOptions = option(default_factory=SACOptions, help="SAC")
+
+    presets: ClassVar[dict[str, dict[str, Any]]] = {
+        # The MBPO paper's InvertedPendulum config (n_train_repeat 10, epoch 250, 100,000
+        # one-step branches per 250 steps, target entropy -0.05, 500 random steps) with
+        # [64, 64] SAC nets and a 3 x 200 ensemble, 50 epochs per fit: returns 1000 / 1000 /
+        # 1000 at 3,000 env steps on seeds 0-2 (first reached at 2,500 / 3,000 / 2,000),
+        # examples/benchmarks/results/mbpo_inverted_pendulum.md (2026-12-14, 2-core AMD EPYC).
+        "InvertedPendulum-v5": {
+            "steps": 3000, "rollout_schedule": (1,), "epoch_length": 250,
+            "model_train_freq": 250, "rollout_batch_size": 100_000, "real_ratio": 0.05,
+            "gradient_steps": 10, "learning_starts": 500, "small_data_scaling": False,
+            "target_entropy": -0.05, "net_arch": (64, 64), "hidden_sizes": (200, 200, 200),
+            "max_epochs": 50,
+        },
+        # The MBPO authors' Hopper config (rollout schedule [20, 150, 1, 15], 20 updates per
+        # step, 5,000 random steps, 125 epochs of 1,000 steps) with 20,000 branches per refit
+        # (paper 100,000) and a 50-epoch cap per fit to fit a CPU. Measured so far only with
+        # the schedule (20, 100, 1, 15): evaluation return 558 at 9,000 env steps, PARTIAL
+        # (stopped at 16,000), examples/benchmarks/results/mbpo_hopper.md (2026-12-14).
+        "Hopper-v5": {
+            "steps": 125_000, "learning_starts": 5000, "rollout_batch_size": 20_000,
+            "max_epochs": 50, "small_data_scaling": False,
+        },
+        # MultiInputPolicy + HER (4 'future' goals), gamma 0.95, 500 random steps, 10 updates
+        # per step, 1-step branches, 20,000 per 250 steps, 3 x 200 ensemble capped at 50
+        # epochs: a smoke run only (success 0.00 at 1,000 steps for MBPO and SAC alike),
+        # examples/benchmarks/results/mbpo_fetch_reach.md (2026-12-15, 2-core Xeon).
+        "FetchReach-v4": {
+            "steps": 5000, "policy": "MultiInputPolicy", "her": True, "gamma": 0.95,
+            "learning_starts": 500, "gradient_steps": 10, "rollout_schedule": (1,),
+            "rollout_batch_size": 20_000, "model_train_freq": 250, "epoch_length": 250,
+            "hidden_sizes": (200, 200, 200), "max_epochs": 50, "small_data_scaling": False,
+        },
+    }  # fmt: skip
+
+    def __post_init__(self) -> None:
+        if isinstance(self.rollout_schedule, numbers.Integral):
+            self.rollout_schedule = (int(self.rollout_schedule),)
+        _check_schedule(self.rollout_schedule)
+        for name in ("epoch_length", "model_train_freq", "rollout_batch_size",
+                     "model_retain_epochs"):  # fmt: skip
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}.")
+        if not 1 <= self.model.num_elites <= self.model.num_members:
+            raise ValueError(
+                f"need 1 <= num_elites <= num_members, got {self.model.num_elites} and "
+                f"{self.model.num_members}."
+            )
+        if not 0.0 <= self.real_ratio <= 1.0:
+            raise ValueError(f"real_ratio must be in [0, 1], got {self.real_ratio}.")
+        if self.on_nonfinite not in ("raise", "drop"):
+            raise ValueError(
+                f"on_nonfinite must be 'raise' or 'drop', got {self.on_nonfinite!r}."
+            )
+        if self.eval_episodes < 0:
+            raise ValueError(f"eval_episodes must be >= 0, got {self.eval_episodes}.")
+
+    def dynamics_model_kwargs(self) -> dict[str, Any]:
+        """Keywords of the :class:`~torchrl_mbrl.models.DynamicsModel` beyond its sizes:
+        ``hidden_sizes``, ``trainer_kwargs`` and :attr:`dynamics_kwargs`."""
+        kwargs = self.model.model_kwargs()
+        kwargs.pop("num_members")
+        kwargs.pop("num_elites")
+        if not kwargs["trainer_kwargs"]:
+            kwargs.pop("trainer_kwargs")
+        return {**kwargs, **self.dynamics_kwargs}
+
+
+def _from_ensemble_kwargs(ensemble_kwargs: Mapping[str, Any]) -> dict[str, Any]:
+    """Flat config overrides for the deprecated ``ensemble_kwargs=`` dict."""
+    warnings.warn(
+        "MBPO(ensemble_kwargs=...) is deprecated: pass hidden_sizes=, max_epochs=, "
+        "trainer_kwargs= (MBPOConfig.model) and dynamics_kwargs= for other DynamicsModel "
+        "keywords.",
+        DeprecationWarning,
+        stacklevel=3,
+    )
+    kwargs = dict(ensemble_kwargs)
+    out: dict[str, Any] = {}
+    if "hidden_sizes" in kwargs:
+        out["hidden_sizes"] = tuple(kwargs.pop("hidden_sizes"))
+    if "trainer_kwargs" in kwargs:
+        out["trainer_kwargs"] = dict(kwargs.pop("trainer_kwargs"))
+    if kwargs:
+        out["dynamics_kwargs"] = kwargs
+    return out
 
 
 def _is_vector(space: spaces.Space) -> bool:
@@ -176,7 +417,7 @@ class _ObsLayout:
         return out
 
 
-class MBPO(SAC):
+class MBPO(RunDirMixin, SAC):
     """
     Model-Based Policy Optimization (MBPO) on top of SB3's Soft Actor-Critic.
 
@@ -312,14 +553,14 @@ class MBPO(SAC):
         self,
         policy: str | type[SACPolicy],
         env: GymEnv | str | None,
-        learning_rate: float | Schedule = 3e-4,
-        buffer_size: int = 1_000_000,
-        learning_starts: int = 100,
-        batch_size: int = 256,
-        tau: float = 0.005,
-        gamma: float = 0.99,
+        learning_rate: float | Schedule | None = None,
+        buffer_size: int | None = None,
+        learning_starts: int | None = None,
+        batch_size: int | None = None,
+        tau: float | None = None,
+        gamma: float | None = None,
         train_freq: int | tuple[int, str] = 1,
-        gradient_steps: int = 20,
+        gradient_steps: int | None = None,
         action_noise: ActionNoise | None = None,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
@@ -327,7 +568,7 @@ class MBPO(SAC):
         n_steps: int = 1,
         ent_coef: str | float = "auto",
         target_update_interval: int = 1,
-        target_entropy: str | float = "auto",
+        target_entropy: str | float | None = None,
         use_sde: bool = False,
         sde_sample_freq: int = -1,
         use_sde_at_warmup: bool = False,
@@ -339,70 +580,89 @@ class MBPO(SAC):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
         *,
-        rollout_schedule: tuple[int, int, int, int] | int = (20, 150, 1, 15),
-        epoch_length: int = 1000,
-        model_train_freq: int = 250,
-        rollout_batch_size: int = 100_000,
-        real_ratio: float = 0.05,
-        model_retain_epochs: int = 1,
-        num_members: int = 7,
-        num_elites: int = 5,
-        ensemble_kwargs: dict[str, Any] | None = None,
+        config: MBPOConfig | None = None,
+        out_dir: str | os.PathLike[str] | None = None,
         termination_fn: TerminationFn | Any | None = None,
-        termination_kwargs: dict[str, Any] | None = None,
-        model_fit_kwargs: dict[str, Any] | None = None,
-        rollout_disagreement_threshold: float | None = None,
         dynamics_model_class: type | None = None,
-        small_data_scaling: bool = True,
-        on_nonfinite: str = "raise",
+        ensemble_kwargs: dict[str, Any] | None = None,
+        **overrides: Any,
     ) -> None:
+        made_env_id: str | None = None
         if isinstance(env, str):
-            from torchrl_mbrl.envs import FlattenGoalObservation, make_env
-
-            env = make_env(env)
-            if policy == "MultiInputPolicy" and isinstance(env, FlattenGoalObservation):
-                env = env.env
-        self.rollout_schedule = _check_schedule(rollout_schedule)
-        for name, value in (
-            ("epoch_length", epoch_length),
-            ("model_train_freq", model_train_freq),
-            ("rollout_batch_size", rollout_batch_size),
-            ("model_retain_epochs", model_retain_epochs),
-        ):
-            if int(value) < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value}.")
-        if not 1 <= num_elites <= num_members:
+            made_env_id, env = env, _make_env_for(env, policy)
+        env_id = made_env_id or _gym_env_id(env)
+        # -- the config: the env id's preset (or the defaults), then what the caller set
+        sac_args = {
+            "learning_rate": learning_rate, "buffer_size": buffer_size,
+            "learning_starts": learning_starts, "batch_size": batch_size, "tau": tau,
+            "gamma": gamma, "gradient_steps": gradient_steps, "target_entropy": target_entropy,
+        }  # fmt: skip
+        direct: dict[str, Any] = {}  # SAC arguments that are no config values (schedules)
+        if callable(learning_rate):
+            direct["learning_rate"] = sac_args.pop("learning_rate")
+        if target_entropy == "auto":
+            sac_args["target_entropy"] = None
+            overrides.setdefault("target_entropy", None)
+        overrides = {**{k: v for k, v in sac_args.items() if v is not None}, **overrides}
+        if ensemble_kwargs is not None:
+            overrides = {**_from_ensemble_kwargs(ensemble_kwargs), **overrides}
+        if isinstance(overrides.get("rollout_schedule"), numbers.Integral):
+            overrides["rollout_schedule"] = (int(overrides["rollout_schedule"]),)
+        if isinstance(policy, str):
+            overrides.setdefault("policy", policy)
+        cfg = (config if config is not None else MBPOConfig.for_env(env_id)).replace(**overrides)
+        if cfg.sac.her and policy == "MlpPolicy":
             raise ValueError(
-                f"need 1 <= num_elites <= num_members, got {num_elites} and {num_members}."
+                "this config uses HerReplayBuffer (her=True, e.g. the FetchReach-v4 preset), "
+                "which needs Dict observations: use MBPO('MultiInputPolicy', ...) or her=False."
             )
-        if not 0.0 <= real_ratio <= 1.0:
-            raise ValueError(f"real_ratio must be in [0, 1], got {real_ratio}.")
-        self.epoch_length = int(epoch_length)
-        self.model_train_freq = int(model_train_freq)
-        self.rollout_batch_size = int(rollout_batch_size)
-        self.real_ratio = float(real_ratio)
-        self.model_retain_epochs = int(model_retain_epochs)
-        self.num_members = int(num_members)
-        self.num_elites = int(num_elites)
-        self.ensemble_kwargs = dict(ensemble_kwargs or {})
+        self._config_dict = cfg.to_dict()
+        sac_kwargs = {**cfg.sac.sac_kwargs(), **direct}
+        if policy_kwargs is not None:
+            sac_kwargs["policy_kwargs"] = {**sac_kwargs.get("policy_kwargs", {}), **policy_kwargs}
+        if replay_buffer_class is not None:
+            sac_kwargs["replay_buffer_class"] = replay_buffer_class
+            sac_kwargs.pop("replay_buffer_kwargs", None)
+        if replay_buffer_kwargs is not None:
+            sac_kwargs["replay_buffer_kwargs"] = replay_buffer_kwargs
+
+        self.rollout_schedule = _check_schedule(cfg.rollout_schedule)
+        self.epoch_length = int(cfg.epoch_length)
+        self.model_train_freq = int(cfg.model_train_freq)
+        self.rollout_batch_size = int(cfg.rollout_batch_size)
+        self.real_ratio = float(cfg.real_ratio)
+        self.model_retain_epochs = int(cfg.model_retain_epochs)
+        self.num_members = int(cfg.model.num_members)
+        self.num_elites = int(cfg.model.num_elites)
+        self.ensemble_kwargs = cfg.dynamics_model_kwargs()  # the DynamicsModel's other keywords
         self.termination_fn = termination_fn
-        self.termination_kwargs = dict(termination_kwargs or {})
-        self.model_fit_kwargs = dict(model_fit_kwargs or {})
-        self.rollout_disagreement_threshold = rollout_disagreement_threshold
+        self.termination_kwargs = dict(cfg.termination_kwargs)
+        self.model_fit_kwargs = dict(cfg.model_fit_kwargs)
+        self.rollout_disagreement_threshold = cfg.rollout_disagreement_threshold
         self.dynamics_model_class = dynamics_model_class
-        if on_nonfinite not in ("raise", "drop"):
-            raise ValueError(f"on_nonfinite must be 'raise' or 'drop', got {on_nonfinite!r}.")
-        self.on_nonfinite = on_nonfinite
+        self.on_nonfinite = cfg.on_nonfinite
+        self.small_data_scaling = bool(cfg.small_data_scaling)
+        self.model_based = bool(cfg.model_based)
         self.nonfinite_dropped = 0  # real transitions dropped (on_nonfinite="drop")
         self.nonfinite_actions_replaced = 0
-        self.small_data_scaling = bool(small_data_scaling)
         self.obs_keys: list[str] | None = None
         self._goal_reward: bool | None = None
-        self._env_id: str | None = None
+        self._env_id: str | None = env_id
+        self._made_env_id = made_env_id  # evaluation envs and load(run_dir) rebuild from it
         self._last_model_train_step: int | None = None
         self._num_model_fits = 0
-        # latest model/* values, kept after the logger dumps (read by sb3_mbrl.cli's rows)
+        # latest model/* values, kept after the logger dumps (copied into the history rows)
         self.model_stats: dict[str, float] = {}
+        # -- the epoch rows and the checkpoints (see learn)
+        self._epochs_logged = 0  # epoch rows in history
+        self._checkpoint_due: int | None = None  # epochs when a checkpoint fell due
+        self._checkpoints = 0  # episode-boundary checkpoints so far (their reset seeds)
+        self._epoch_returns: list[float] = []  # training episodes finished in this epoch
+        self._time_spent = (0.0, 0.0)  # wall, CPU seconds of learn() before this session
+        self._session_start: tuple[float, float] | None = None
+        self._resumed = False  # loaded from a checkpoint: learn() continues its count
+        self._fresh_episode = False  # the env was just reset by _restart_episode
+        self._stream_seeds = _stream_seeds(seed)
 
         if replay_buffer_class is MixedReplayBuffer:
             warnings.warn(
@@ -411,45 +671,39 @@ class MBPO(SAC):
                 DeprecationWarning,
                 stacklevel=2,
             )
-            replay_buffer_class = None
-            replay_buffer_kwargs = dict(replay_buffer_kwargs or {})
-            replay_buffer_kwargs.pop("model_buffer_size", None)
-            self.real_ratio = float(replay_buffer_kwargs.pop("real_ratio", self.real_ratio))
+            sac_kwargs.pop("replay_buffer_class")
+            rb_kwargs = dict(sac_kwargs.pop("replay_buffer_kwargs", None) or {})
+            rb_kwargs.pop("model_buffer_size", None)
+            self.real_ratio = float(rb_kwargs.pop("real_ratio", self.real_ratio))
+            if rb_kwargs:
+                sac_kwargs["replay_buffer_kwargs"] = rb_kwargs
         super().__init__(
             policy,
             env,  # type: ignore[arg-type]
-            learning_rate,
-            buffer_size,
-            learning_starts,
-            batch_size,
-            tau,
-            gamma,
-            train_freq,
-            gradient_steps,
-            action_noise,
-            replay_buffer_class,
-            replay_buffer_kwargs,
-            optimize_memory_usage,
-            n_steps,
-            ent_coef,
-            target_update_interval,
-            target_entropy,
-            use_sde,
-            sde_sample_freq,
-            use_sde_at_warmup,
-            stats_window_size,
-            tensorboard_log,
-            policy_kwargs,
-            verbose,
-            seed,
-            device,
+            train_freq=train_freq,
+            action_noise=action_noise,
+            optimize_memory_usage=optimize_memory_usage,
+            n_steps=n_steps,
+            ent_coef=ent_coef,
+            target_update_interval=target_update_interval,
+            use_sde=use_sde,
+            sde_sample_freq=sde_sample_freq,
+            use_sde_at_warmup=use_sde_at_warmup,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            seed=seed,
+            device=device,
             _init_setup_model=False,
+            **sac_kwargs,
         )
         # SAC has checked the action space (AssertionError, as SAC); now the observation space.
         if getattr(self, "observation_space", None) is not None:
             self._layout = _ObsLayout(self.observation_space)
-        if self.env is not None:
+        if self.env is not None and self._env_id is None:
             self._env_id = _env_id(self.env)
+        name = "MBPO" if self.model_based else "SAC (MBPO's baseline)"
+        self._open_run_dir(out_dir, self._config_dict, title=f"{name} {env_id} seed {seed}")
         if _init_setup_model:
             self._setup_model()
 
@@ -482,11 +736,201 @@ class MBPO(SAC):
             )
         self._task, self._termination, self.termination_model = self._resolve_termination()
         self.dynamics_model = self._make_dynamics_model()
-        seed = 0 if self.seed is None else int(self.seed)
         self._rollout_generator = th.Generator(device=self.device)
-        self._rollout_generator.manual_seed(seed + 1)
+        self._rollout_generator.manual_seed(self._stream_seeds["rollout"])
         self.model_pool = ModelPool(self.observation_space, self.action_dim, 0, device=self.device)
         self.model_pool.resize(self._model_pool_capacity(self.rollout_length, self._num_real()))
+
+    # --- the one API of PETS, PILCO and MBPO -----------------------------------------------
+    algo_name: ClassVar[str] = "mbpo"
+    checkpoint_name: ClassVar[str] = "agent.zip"
+    budget_unit: ClassVar[str] = "steps"
+    run_logger_attr: ClassVar[str] = "run_logger"  # SB3's algorithms own `logger`
+
+    @property
+    def config(self) -> MBPOConfig:
+        """The resolved :class:`MBPOConfig` (``config.json`` of a run directory)."""
+        return MBPOConfig.from_dict(self._config_dict)
+
+    @property
+    def env_id(self) -> str | None:
+        """The env's id (``None`` when the env has no spec)."""
+        return self._env_id
+
+    @property
+    def budget_done(self) -> int:
+        """Env steps run so far (:attr:`num_timesteps`)."""
+        return int(self.num_timesteps)
+
+    def learn(  # type: ignore[override]
+        self: SelfMBPO,
+        total_timesteps: int | None = None,
+        callback: Any = None,
+        log_interval: int = 4,
+        tb_log_name: str = "MBPO",
+        reset_num_timesteps: bool | None = None,
+        progress_bar: bool = False,
+    ) -> SelfMBPO:
+        """
+        Train for ``total_timesteps`` env steps (see SB3's ``learn``); :return: ``self``
+
+        One row per MBPO epoch (``epoch_length`` env steps) goes to :attr:`history` (and the
+        run directory's files): ``epoch``, ``env_steps``, ``return`` (the mean of
+        ``eval_episodes`` deterministic episodes on a separate env built from the env id; for
+        an env given as an object, or ``eval_episodes=0``, the mean return of the training
+        episodes that ended in the epoch), ``return_std``, ``train_return``, ``episodes``,
+        ``wall_time_s``, ``cpu_time_s`` (this run's learn() time, resumes included) and the
+        latest ``model/*`` statistics. With ``out_dir``, the checkpoint ``agent.zip`` and
+        ``summary.json`` are written at the first episode end after each epoch's end (where
+        the env starts a fresh, seeded episode, so a run resumed from it is the same run),
+        at the latest one epoch later, and when ``learn`` returns.
+
+        :param total_timesteps: Env steps to run (default: what is left of ``config.steps``)
+        :param callback: As SAC
+        :param log_interval: As SAC
+        :param tb_log_name: As SAC
+        :param reset_num_timesteps: As SAC; default ``True``, except for an agent that
+            continues a run (loaded from a checkpoint, or with history rows): ``False``
+        :param progress_bar: SB3's progress bar (default off, as in SB3; ``mbrl train``
+            shows it unless ``--no-progress``)
+        """
+        if total_timesteps is None:
+            total_timesteps = max(0, self.config.steps - self.num_timesteps)
+        if reset_num_timesteps is None:
+            reset_num_timesteps = not (self.history or self._resumed)
+        if reset_num_timesteps:
+            self._epochs_logged, self._checkpoint_due, self._epoch_returns = 0, None, []
+        self._session_start = (time.perf_counter(), time.process_time())
+        try:
+            super().learn(
+                total_timesteps,
+                callback=callback,
+                log_interval=log_interval,
+                tb_log_name=tb_log_name,
+                reset_num_timesteps=reset_num_timesteps,
+                progress_bar=progress_bar,
+            )
+            self._iteration_done()
+        finally:
+            self._time_spent = self._elapsed()
+            self._session_start = None
+        self.write_checkpoint()
+        return self
+
+    def collect_rollouts(self, *args: Any, **kwargs: Any) -> Any:
+        """SB3's collection, after the epoch bookkeeping of the iteration that just ended."""
+        self._iteration_done()
+        self._fresh_episode = False
+        return super().collect_rollouts(*args, **kwargs)
+
+    def _iteration_done(self) -> None:
+        # Called between SB3's iterations (collect + train): log the epochs that ended, then
+        # checkpoint where the env starts a new episode (n_envs == 1), which this run and a
+        # run resumed from the checkpoint both start by a reset with the same seed.
+        epochs = self.num_timesteps // self.epoch_length
+        if epochs > self._epochs_logged:
+            self._log_epochs(epochs)
+            if self._checkpoint_due is not None:
+                # no episode ended for a whole epoch: checkpoint anyway (a run resumed from
+                # here restarts the interrupted episode from a reset)
+                self.write_checkpoint()
+            self._checkpoint_due = epochs
+        if self._checkpoint_due is None:
+            return
+        starts = self._last_episode_starts
+        if self.n_envs == 1 and starts is not None and bool(np.asarray(starts)[0]):
+            self._restart_episode(self._checkpoints)
+            self._checkpoints += 1
+            self._checkpoint_due = None
+            self.write_checkpoint()
+
+    def _restart_episode(self, index: int) -> None:
+        """Reset the env with the ``index``-th seed of the ``episode_resets`` stream."""
+        assert self.env is not None
+        seq = np.random.SeedSequence([self._stream_seeds["episode_resets"], int(index)])
+        self.env.seed(int(seq.generate_state(1)[0]))
+        self._last_obs = self.env.reset()  # type: ignore[assignment]
+        self._last_episode_starts = np.ones((self.env.num_envs,), dtype=bool)
+        if self._vec_normalize_env is not None:
+            self._last_original_obs = self._vec_normalize_env.get_original_obs()
+        self._fresh_episode = True
+
+    def _elapsed(self) -> tuple[float, float]:
+        wall, cpu = self._time_spent
+        if self._session_start is not None:
+            wall += time.perf_counter() - self._session_start[0]
+            cpu += time.process_time() - self._session_start[1]
+        return wall, cpu
+
+    def _update_info_buffer(
+        self, infos: list[dict[str, Any]], dones: np.ndarray | None = None
+    ) -> None:
+        super()._update_info_buffer(infos, dones)
+        for i, info in enumerate(infos):
+            episode = info.get("episode")
+            if (dones is None or dones[i]) and isinstance(episode, dict) and "r" in episode:
+                self._epoch_returns.append(float(episode["r"]))
+
+    def _log_epochs(self, epochs: int) -> None:
+        """One history row per epoch that ended (several only when ``n_envs`` > an epoch)."""
+        if self.out_dir is not None:
+            try:
+                check_writable(self.out_dir)
+            except OSError as err:
+                raise OSError(
+                    err.errno,
+                    f"{err.strerror}, found at the end of epoch {epochs - 1} (env step "
+                    f"{self.num_timesteps}); the run stops here",
+                ) from err
+        evaluation = self.evaluate(epochs - 1)
+        train = np.asarray(self._epoch_returns, dtype=float)
+        self._epoch_returns = []
+        ret = evaluation if evaluation is not None else (train if train.size else None)
+        wall, cpu = self._elapsed()
+        while self._epochs_logged < epochs:
+            row: dict[str, Any] = {
+                "epoch": self._epochs_logged,
+                "env_steps": int(self.num_timesteps),
+                "return": None if ret is None else float(ret.mean()),
+                "return_std": None if ret is None else float(ret.std()),
+                "train_return": float(train.mean()) if train.size else None,
+                "episodes": int(train.size),
+                "wall_time_s": round(wall, 3),
+                "cpu_time_s": round(cpu, 3),
+            }
+            row.update({f"model/{k}": v for k, v in self.model_stats.items()})
+            if self.on_nonfinite == "drop":
+                row["nonfinite_dropped"] = int(self.nonfinite_dropped)
+            self._log_row(row)
+            self._epochs_logged += 1
+
+    def evaluate(self, index: int = 0) -> np.ndarray | None:
+        """
+        Returns of ``config.eval_episodes`` deterministic episodes on a separate env built
+        from the env id (episode ``j`` of evaluation ``index`` reset with its own seed of the
+        ``evaluation`` stream); ``None`` without an env id or with ``eval_episodes=0``.
+
+        :param index: Which evaluation (the epoch), for its episode seeds
+        :return: The returns ``[eval_episodes]``
+        """
+        episodes = self.config.eval_episodes
+        if episodes == 0 or self._made_env_id is None:
+            return None
+        env = self.__dict__.get("_eval_env")
+        if env is None:
+            env = self._eval_env = _make_env_for(self._made_env_id, self.policy_class)
+        seq = np.random.SeedSequence([self._stream_seeds["evaluation"], int(index)])
+        returns = []
+        for seed in seq.generate_state(episodes):
+            obs, _ = env.reset(seed=int(seed))
+            total, done = 0.0, False
+            while not done:
+                action, _ = self.predict(obs, deterministic=True)
+                obs, reward, terminated, truncated, _ = env.step(action)
+                total += float(reward)
+                done = bool(terminated or truncated)
+            returns.append(total)
+        return np.asarray(returns)
 
     @property
     def mixed_buffer(self) -> MixedReplayBuffer:
@@ -531,7 +975,7 @@ class MBPO(SAC):
             self._env_id,
         )
         kwargs = dict(self.termination_kwargs)
-        kwargs.setdefault("seed", (0 if self.seed is None else int(self.seed)) + 3)
+        kwargs.setdefault("seed", self._stream_seeds["termination"])
         model = TerminationModel(full_dim, device=self.device, **kwargs)
         return None, model, model
 
@@ -553,7 +997,7 @@ class MBPO(SAC):
             num_elites=self.num_elites,
             learn_reward=not self._goal_reward,
             device=self.device,
-            seed=self.seed,
+            seed=self._stream_seeds["dynamics"],
             **kwargs,
         )
 
@@ -656,6 +1100,9 @@ class MBPO(SAC):
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         """Refit the model and refresh the model pool when due, then run SAC's updates on
         mixed minibatches (:attr:`mixed_buffer`)."""
+        if not self.model_based:  # the SAC baseline
+            super().train(gradient_steps, batch_size)
+            return
         last = self._last_model_train_step
         due = last is None or self.num_timesteps - last >= self.model_train_freq
         # the model needs a few rows to split off a holdout (learning_starts=0 reaches here
@@ -1008,6 +1455,84 @@ class MBPO(SAC):
             if pool_path is not None and pool_path.is_file():
                 self.load_model_pool(pool_path)
 
+    # --- resume: what a run continued from a checkpoint needs to be the same run --------------
+    def _save_checkpoint(self, path: pathlib.Path) -> pathlib.Path:
+        self.save(path, resume_state=True)
+        return path
+
+    def _generators(self) -> dict[str, th.Generator]:
+        """MBPO's torch generators by name (those the dynamics/termination models have)."""
+        gens = {"rollout": self._rollout_generator}
+        for name, owner in (
+            ("dynamics_sample", self.dynamics_model),
+            ("dynamics_trainer", getattr(self.dynamics_model, "trainer", None)),
+            ("termination", self.termination_model),
+        ):
+            gen = getattr(owner, "generator", None)
+            if isinstance(gen, th.Generator):
+                gens[name] = gen
+        return gens
+
+    def _write_resume_state(self, archive: zipfile.ZipFile) -> None:
+        arrays: dict[str, np.ndarray] = {}
+        np_state = np.random.get_state()  # noqa: NPY002 (SB3 samples its buffers with it)
+        arrays["rng/numpy_global"] = np_state[1]  # type: ignore[index]
+        arrays["rng/torch_global"] = th.get_rng_state().numpy()
+        for name, gen in self._generators().items():
+            arrays[f"rng/{name}"] = gen.get_state().numpy()
+        buffer: dict[str, Any] = {}
+        if self.replay_buffer is not None:
+            buffer = _buffer_state(self.replay_buffer, arrays)
+        state = {
+            "format": 1,
+            # the env has just started an episode from a seeded reset that load repeats
+            "exact": bool(self._fresh_episode and self.n_envs == 1),
+            "numpy_global": [np_state[0], *[_py(v) for v in np_state[2:]]],  # type: ignore[index]
+            "python_random": _py(random.getstate()),
+            "action_space": self.action_space.np_random.bit_generator.state,
+            "replay_buffer": buffer,
+        }
+        archive.writestr(_RESUME_ENTRY, json.dumps(state))
+        npz = io.BytesIO()
+        np.savez(npz, **arrays)
+        archive.writestr(_RESUME_ARRAYS_ENTRY, npz.getvalue())
+        pool = io.BytesIO()
+        th.save(self.model_pool.ring_state(), pool)
+        archive.writestr(_RESUME_POOL_ENTRY, pool.getvalue())
+
+    def _read_resume_state(self, path: pathlib.Path) -> bool:
+        """Restore :meth:`_write_resume_state`'s entries; :return: whether the zip had them"""
+        with zipfile.ZipFile(path) as archive:
+            if _RESUME_ENTRY not in archive.namelist():
+                return False
+            state = json.loads(archive.read(_RESUME_ENTRY).decode())
+            with np.load(io.BytesIO(archive.read(_RESUME_ARRAYS_ENTRY)), allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+            pool = th.load(
+                io.BytesIO(archive.read(_RESUME_POOL_ENTRY)), map_location="cpu", weights_only=True
+            )
+        if self.replay_buffer is not None and state["replay_buffer"]:
+            _load_buffer_state(self.replay_buffer, state["replay_buffer"], arrays)
+        self.model_pool.load_ring_state(pool)
+        for name, gen in self._generators().items():
+            if f"rng/{name}" in arrays:
+                gen.set_state(th.from_numpy(arrays[f"rng/{name}"].copy()))
+        self.action_space.np_random.bit_generator.state = state["action_space"]
+        # the env's episode: start it from the reset that the saved run made (exact), or
+        # from the next seed of the stream (the interrupted episode restarts)
+        if self.env is not None:
+            exact = bool(state["exact"])
+            self._restart_episode(self._checkpoints - 1 if exact else self._checkpoints)
+            if not exact:
+                self._checkpoints += 1
+        # global generators last: building the agent above drew from them
+        kind, *rest = state["numpy_global"]
+        np.random.set_state((kind, arrays["rng/numpy_global"], *rest))  # noqa: NPY002
+        th.set_rng_state(th.from_numpy(arrays["rng/torch_global"].copy()))
+        random.setstate(_tuples(state["python_random"]))
+        self._resumed = True
+        return True
+
     # --- save / load -----------------------------------------------------------------------
     def _dynamics_optimizer_name(self) -> str | None:
         model = self.__dict__.get("dynamics_model")
@@ -1045,6 +1570,10 @@ class MBPO(SAC):
             "_rollout_generator",
             "_action_low",
             "_action_high",
+            "run_logger",
+            "out_dir",
+            "_eval_env",
+            "_session_start",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -1115,6 +1644,8 @@ class MBPO(SAC):
         path: str | os.PathLike[str] | io.BufferedIOBase,
         exclude: Iterable[str] | None = None,
         include: Iterable[str] | None = None,
+        *,
+        resume_state: bool = False,
     ) -> None:
         """
         Save the agent to a zip file, atomically (see SB3's ``save``).
@@ -1129,11 +1660,16 @@ class MBPO(SAC):
             writable file object
         :param exclude: Parameters to exclude in addition to the default ones
         :param include: Parameters that might be excluded but should be included anyway
+        :param resume_state: Also store what a resumed run needs to be the same run (the
+            real replay buffer, the model pool, every random generator's state, the env
+            reset counter): the run directory's ``agent.zip`` has it
         """
         buf = io.BytesIO()
         super().save(buf, exclude=exclude, include=include)
         with zipfile.ZipFile(buf, mode="a") as archive:
             archive.writestr(_DYNAMICS_CONFIG_ENTRY, json.dumps(self._dynamics_config_or_reason()))
+            if resume_state:
+                self._write_resume_state(archive)
         if isinstance(path, (str, os.PathLike)):
             target = pathlib.Path(path)
             if target.suffix == "":
@@ -1175,14 +1711,28 @@ class MBPO(SAC):
         :param kwargs: Attributes to change on the loaded agent
         :return: The loaded agent
         """
-        if isinstance(env, str):
-            from torchrl_mbrl.envs import make_env
-
-            env = make_env(env)
+        out_dir = kwargs.pop("out_dir", None)
+        saved: dict[str, Any] = {}
         if isinstance(path, (str, os.PathLike)):
+            if pathlib.Path(path).is_dir():  # a run directory: resume it
+                out_dir = path if out_dir is None else out_dir
+                path = cls.checkpoint_file(path)
             path = _existing_zip_path(path)
             _check_agent_zip(path)
-        return super().load(
+            saved = _zip_plain_data(path)
+            if env is None and out_dir is not None:
+                env = saved.get("_made_env_id")
+                if env is None:
+                    raise ValueError(
+                        f"{str(path)!r} was trained on an env given as an object: pass env= "
+                        "(the same env) to resume it."
+                    )
+        made_env_id = None
+        if isinstance(env, str):
+            made_env_id = env
+            policy = (saved.get("_config_dict") or {}).get("policy", "MlpPolicy")
+            env = _make_env_for(env, policy)
+        model = super().load(
             path,
             env=env,
             device=device,
@@ -1191,6 +1741,14 @@ class MBPO(SAC):
             force_reset=force_reset,
             **kwargs,
         )
+        if made_env_id is not None:
+            model._made_env_id = made_env_id
+        model._resumed = isinstance(path, pathlib.Path) and model._read_resume_state(path)
+        model._open_run_dir(
+            out_dir, model._config_dict, title=f"MBPO {model.env_id} seed {model.seed}",
+            rows=model.history,
+        )
+        return model
 
     def _dynamics_config(self) -> dict[str, Any]:
         """Plain-data constructor arguments of :attr:`dynamics_model` (raises ``TypeError``)."""
@@ -1316,6 +1874,76 @@ class MBPO(SAC):
         if state.get("optimizer") is not None and isinstance(optimizer, th.optim.Optimizer):
             optimizer.load_state_dict(state["optimizer"])
         return model
+
+
+# --- mbrl train mbpo ---------------------------------------------------------------------------
+def _cli_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--algo", choices=("mbpo", "sac"), default=None,
+        help="sac: the SAC baseline (no model; real data only) with the same config, rows and "
+        "run directory (default mbpo)",
+    )  # fmt: skip
+    parser.add_argument("--verbose", type=int, default=0, help="SB3's verbosity (stdout logs)")
+
+
+def _sb3_logs(agent: MBPO, run_dir: pathlib.Path, verbose: int) -> MBPO:
+    from stable_baselines3.common.logger import configure
+
+    agent.verbose = verbose
+    agent.set_logger(configure(str(run_dir / "sb3"), ["stdout", "csv"] if verbose else ["csv"]))
+    return agent
+
+
+def _cli_build(args: argparse.Namespace, config: MBPOConfig, out: pathlib.Path) -> MBPO:
+    if args.algo == "sac":
+        config = config.replace(model_based=False)
+    agent = MBPO(
+        config.policy, args.env, config=config, seed=args.seed, device=args.device or "cpu",
+        out_dir=out,
+    )  # fmt: skip
+    return _sb3_logs(agent, out, args.verbose)
+
+
+def _cli_resume(args: argparse.Namespace, run_dir: pathlib.Path) -> MBPO:
+    if args.algo is not None:
+        raise SystemExit("mbrl train mbpo: --resume continues the saved run; drop --algo.")
+    agent = MBPO.load(run_dir, device=args.device or "cpu")
+    if args.progress is not None:
+        agent._config_dict = agent.config.replace(progress=args.progress).to_dict()
+    return _sb3_logs(agent, run_dir, args.verbose)
+
+
+def _cli_report(agent: MBPO) -> None:
+    print(json.dumps(agent.summary()))
+
+
+def cli_main(argv: Sequence[str] | None = None) -> int:
+    """
+    ``mbrl train mbpo``: train MBPO (or ``--algo sac``, the SAC baseline) into a run directory.
+
+    The flags are :class:`MBPOConfig`'s fields (``mbrl train mbpo --help``) plus the shared
+    ``--env --seed --out --device --threads --resume``; ``--env ID`` starts from the env's
+    preset, as ``MBPO(policy, "ID")`` does. The run directory (default
+    ``runs/mbpo/<env>-s<seed>``) holds ``config.json``, ``progress.csv``/``progress.json``
+    (one row per epoch), ``learning_curve.png``, ``summary.json``, the checkpoint
+    ``agent.zip`` and SB3's own logs under ``sb3/``; ``--resume RUN_DIR`` continues it.
+
+    :param argv: The arguments after ``mbrl train mbpo``
+    :return: The exit code
+    """
+    return train_cli(
+        argv,
+        prog="mbrl train mbpo",
+        description="Train MBPO (a stable-baselines3 SAC subclass) into a run directory.",
+        config_cls=MBPOConfig,
+        default_env="InvertedPendulum-v5",
+        budget_field="steps",
+        build=_cli_build,
+        resume=_cli_resume,
+        learn=lambda agent, n: agent.learn(n, progress_bar=agent.config.progress),
+        extra_arguments=_cli_arguments,
+        report=_cli_report,
+    )
 
 
 # --- helpers ---------------------------------------------------------------------------------
@@ -1478,10 +2106,82 @@ def _read_zip_dynamics(path: pathlib.Path) -> dict[str, Any]:
     return state
 
 
-def _check_schedule(schedule: tuple[int, int, int, int] | int) -> tuple[int, int, int, int]:
+_RESUME_ENTRY = "resume_state.json"
+_RESUME_ARRAYS_ENTRY = "resume_arrays.npz"
+_RESUME_POOL_ENTRY = "resume_model_pool.pt"  # not .pth: SB3's loader reads those as params
+
+
+def _py(value: Any) -> Any:
+    """JSON-able copy of ``value`` (tuples -> lists, numpy scalars -> Python)."""
+    if isinstance(value, (tuple, list)):
+        return [_py(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def _tuples(value: Any) -> Any:
+    """Inverse of :func:`_py` for ``random.getstate()`` (nested lists -> tuples)."""
+    return tuple(_tuples(v) for v in value) if isinstance(value, list) else value
+
+
+def _buffer_state(rb: ReplayBuffer, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
+    """The filled part of an SB3 replay buffer (any subclass: its array attributes whose first
+    axis is the buffer's, other arrays whole, plain scalars), arrays into ``arrays``."""
+    upper = rb.buffer_size if rb.full else rb.pos
+    scalars: dict[str, Any] = {}
+    for name, value in vars(rb).items():
+        items = value.items() if isinstance(value, dict) else [(None, value)]
+        for key, arr in items:
+            if isinstance(arr, np.ndarray):
+                cut = arr.ndim > 0 and arr.shape[0] == rb.buffer_size
+                entry = f"rb/{name}" if key is None else f"rb/{name}/{key}"
+                arrays[entry] = arr[:upper] if cut else arr
+                scalars.setdefault("_arrays", []).append([name, key, cut])
+        if isinstance(value, (bool, int, float)) and not isinstance(value, np.generic):
+            scalars[name] = value
+    return scalars
+
+
+def _load_buffer_state(rb: ReplayBuffer, state: dict[str, Any], arrays: dict[str, Any]) -> None:
+    for name, key, cut in state.get("_arrays", []):
+        saved = arrays[f"rb/{name}" if key is None else f"rb/{name}/{key}"]
+        target = getattr(rb, name) if key is None else getattr(rb, name)[key]
+        if cut:
+            target[: len(saved)] = saved
+        else:
+            target[...] = saved
+    for name, value in state.items():
+        if name != "_arrays":
+            setattr(rb, name, value)
+
+
+def _zip_plain_data(path: pathlib.Path) -> dict[str, Any]:
+    """The plain (JSON, not pickled) values of an agent zip's ``data`` entry."""
+    with zipfile.ZipFile(path) as archive:
+        data = json.loads(archive.read("data").decode())
+    return {
+        k: v for k, v in data.items() if not (isinstance(v, dict) and ":serialized:" in v)
+    }
+
+
+def _make_env_for(env_id: str, policy: Any) -> Any:
+    """The env ``MBPO(policy, env_id)`` builds (goal dicts kept for ``MultiInputPolicy``)."""
+    from torchrl_mbrl.envs import FlattenGoalObservation, make_env
+
+    env = make_env(env_id)
+    multi = policy == "MultiInputPolicy" or getattr(policy, "__name__", "") == "MultiInputPolicy"
+    if multi and isinstance(env, FlattenGoalObservation):
+        env = env.env
+    return env
+
+
+def _check_schedule(schedule: Sequence[int] | int) -> tuple[int, int, int, int]:
     if isinstance(schedule, numbers.Integral):
-        schedule = (0, 1, int(schedule), int(schedule))
-    schedule = tuple(int(v) for v in schedule)  # type: ignore[assignment]
+        schedule = (int(schedule),)
+    schedule = tuple(int(v) for v in schedule)
+    if len(schedule) == 1:
+        schedule = (0, 1, schedule[0], schedule[0])
     if len(schedule) != 4:
         raise ValueError(
             "rollout_schedule must be (min_epoch, max_epoch, min_length, max_length) or an int, "
@@ -1494,6 +2194,24 @@ def _check_schedule(schedule: tuple[int, int, int, int] | int) -> tuple[int, int
             f"got {schedule}."
         )
     return schedule  # type: ignore[return-value]
+
+
+#: MBPO's own random streams, each seeded from ``spawn_seeds(seed, _STREAMS)`` (append only).
+_STREAMS = ("rollout", "dynamics", "termination", "evaluation", "episode_resets")
+
+
+def _stream_seeds(seed: int | None) -> dict[str, int]:
+    """One seed per stream of :data:`_STREAMS`; ``seed=None`` draws the root from the OS once
+    (saved with the agent, so a resumed run keeps its streams)."""
+    root = int(np.random.SeedSequence().entropy % 2**63) if seed is None else int(seed)
+    return {k: int(v) for k, v in spawn_seeds(root, _STREAMS).items()}  # type: ignore[arg-type]
+
+
+def _gym_env_id(env: Any) -> str | None:
+    """The id of a gymnasium env's (or a VecEnv's first env's) spec, else ``None``."""
+    if isinstance(env, VecEnv):
+        return _env_id(env)
+    return getattr(getattr(env, "spec", None), "id", None)
 
 
 def _has_compute_reward(env: VecEnv) -> bool:

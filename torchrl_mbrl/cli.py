@@ -16,7 +16,7 @@ __all__ = ["main"]
 # algorithm -> module exposing ``cli_main(argv: list[str]) -> int``
 _ALGORITHMS = {
     "pets": "torchrl_mbrl.pets",
-    "mbpo": "sb3_mbrl.cli",
+    "mbpo": "sb3_mbrl.mbpo",
     "pilco": "torchrl_mbrl.pilco.cli",
 }
 

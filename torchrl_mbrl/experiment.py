@@ -208,6 +208,9 @@ class RunDirMixin:
     algo_name: ClassVar[str] = ""
     checkpoint_name: ClassVar[str] = "agent.pt"
     budget_unit: ClassVar[str] = ""
+    # the attribute holding the RunLogger ("run_logger" where a host class owns `logger`, as
+    # SB3's algorithms do)
+    run_logger_attr: ClassVar[str] = "logger"
 
     out_dir: Path | None
     logger: RunLogger | None
@@ -225,21 +228,23 @@ class RunDirMixin:
     ) -> None:
         """Set :attr:`out_dir`, :attr:`logger` and :attr:`history` (``rows`` when resuming)."""
         self.out_dir = None if out_dir is None else Path(out_dir)
-        self.logger = None
+        logger = None
         self.history = [dict(r) for r in rows or ()]
         if self.out_dir is not None:
-            self.logger = RunLogger(
+            logger = RunLogger(
                 self.out_dir, config=config, x_key=x_key, y_key=y_key, title=title,
                 rows=self.history,
             )
-            self.history = self.logger.rows
+            self.history = logger.rows
+        setattr(self, self.run_logger_attr, logger)
 
     def _log_row(self, row: Mapping[str, Any], **plot_kwargs: Any) -> dict[str, Any]:
         """Append ``row`` to :attr:`history` (and the run directory's files); returns it."""
         row = {k: v for k, v in row.items() if v is not None}
-        if self.logger is not None:
-            self.logger.log(row)
-            self.logger.plot(**plot_kwargs)
+        logger = getattr(self, self.run_logger_attr)
+        if logger is not None:
+            logger.log(row)
+            logger.plot(**plot_kwargs)
             return self.history[-1]
         row = {k: _jsonable(v) for k, v in row.items()}
         self.history.append(row)
@@ -288,11 +293,16 @@ class RunDirMixin:
     def write_checkpoint(self) -> Path | None:
         """Save the agent to :attr:`checkpoint_path` and write ``summary.json`` (no-op without
         a run directory); returns the checkpoint's path."""
-        if self.out_dir is None or self.logger is None:
+        logger = getattr(self, self.run_logger_attr)
+        if self.out_dir is None or logger is None:
             return None
-        path = self.save(self.checkpoint_path)  # type: ignore[attr-defined]
-        self.logger.write_json("summary.json", self.summary())
+        path = self._save_checkpoint(self.checkpoint_path)
+        logger.write_json("summary.json", self.summary())
         return Path(path) if path is not None else self.checkpoint_path
+
+    def _save_checkpoint(self, path: Path) -> Any:
+        """Write the checkpoint file (``save(path)``; MBPO adds its resume state)."""
+        return self.save(path)  # type: ignore[attr-defined]
 
 
 def default_run_dir(algo: str, env_id: str, seed: int | None) -> Path:

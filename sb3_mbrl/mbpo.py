@@ -824,21 +824,20 @@ class MBPO(RunDirMixin, SAC):
         return super().collect_rollouts(*args, **kwargs)
 
     def _iteration_done(self) -> None:
-        # Called between SB3's iterations (collect + train): log the epochs that ended, then
-        # checkpoint where the env starts a new episode (n_envs == 1), which this run and a
-        # run resumed from the checkpoint both start by a reset with the same seed.
+        # Called between SB3's iterations (collect + train). At an epoch's end: its row and a
+        # checkpoint. A checkpoint is exact (a run resumed from it is the same run) where the
+        # env starts a new episode: this run and the resumed one both start it by a reset
+        # with the same seed. Mid-episode (or with n_envs > 1) the epoch's checkpoint is
+        # followed by an exact one at the first episode end, unless the next epoch ends first.
+        starts = self._last_episode_starts
+        boundary = self.n_envs == 1 and starts is not None and bool(np.asarray(starts)[0])
         epochs = self.num_timesteps // self.epoch_length
         if epochs > self._epochs_logged:
             self._log_epochs(epochs)
-            if self._checkpoint_due is not None:
-                # no episode ended for a whole epoch: checkpoint anyway (a run resumed from
-                # here restarts the interrupted episode from a reset)
-                self.write_checkpoint()
             self._checkpoint_due = epochs
-        if self._checkpoint_due is None:
-            return
-        starts = self._last_episode_starts
-        if self.n_envs == 1 and starts is not None and bool(np.asarray(starts)[0]):
+            if not boundary:
+                self.write_checkpoint()
+        if self._checkpoint_due is not None and boundary:
             self._restart_episode(self._checkpoints)
             self._checkpoints += 1
             self._checkpoint_due = None
@@ -942,7 +941,7 @@ class MBPO(RunDirMixin, SAC):
         full_dim = self._layout.dim(self._layout.vector_keys)
         task = None
         if self._env_id is not None:
-            from torchrl_mbrl.envs import get_task
+            from torchrl_mbrl.envs.tasks import get_task
 
             try:
                 task = get_task(self._env_id)
@@ -965,7 +964,7 @@ class MBPO(RunDirMixin, SAC):
             return task, fn, None
         if task is not None:
             return task, task.termination, None
-        from torchrl_mbrl.models import TerminationModel
+        from torchrl_mbrl.models.termination import TerminationModel
 
         # logged, not warnings.warn: SB3's own tests assert that SAC's code paths stay silent
         _LOG.warning(
@@ -982,7 +981,7 @@ class MBPO(RunDirMixin, SAC):
     def _make_dynamics_model(self) -> th.nn.Module:
         cls = self.dynamics_model_class
         if cls is None:
-            from torchrl_mbrl.models import DynamicsModel
+            from torchrl_mbrl.models.dynamics import DynamicsModel
 
             cls = DynamicsModel
         kwargs = dict(self.ensemble_kwargs)
@@ -1457,6 +1456,9 @@ class MBPO(RunDirMixin, SAC):
 
     # --- resume: what a run continued from a checkpoint needs to be the same run --------------
     def _save_checkpoint(self, path: pathlib.Path) -> pathlib.Path:
+        if self._session_start is not None:  # the checkpoint holds the time spent so far
+            self._time_spent = self._elapsed()
+            self._session_start = (time.perf_counter(), time.process_time())
         self.save(path, resume_state=True)
         return path
 
@@ -1831,7 +1833,7 @@ class MBPO(RunDirMixin, SAC):
                 "agent with MBPO.load (trusted files only) and save_dynamics_model again."
             )
         if dynamics_model_class is None:
-            from torchrl_mbrl.models import DynamicsModel
+            from torchrl_mbrl.models.dynamics import DynamicsModel
 
             dynamics_model_class = DynamicsModel
         expected = f"{dynamics_model_class.__module__}.{dynamics_model_class.__qualname__}"
@@ -1843,7 +1845,7 @@ class MBPO(RunDirMixin, SAC):
             )
         task = None
         if config.get("task") is not None:
-            from torchrl_mbrl.envs import get_task
+            from torchrl_mbrl.envs.tasks import get_task
 
             try:
                 task = get_task(config["task"])
@@ -2167,7 +2169,7 @@ def _zip_plain_data(path: pathlib.Path) -> dict[str, Any]:
 
 def _make_env_for(env_id: str, policy: Any) -> Any:
     """The env ``MBPO(policy, env_id)`` builds (goal dicts kept for ``MultiInputPolicy``)."""
-    from torchrl_mbrl.envs import FlattenGoalObservation, make_env
+    from torchrl_mbrl.envs.wrappers import FlattenGoalObservation, make_env
 
     env = make_env(env_id)
     multi = policy == "MultiInputPolicy" or getattr(policy, "__name__", "") == "MultiInputPolicy"

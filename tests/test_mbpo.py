@@ -31,7 +31,9 @@ def tiny(**overrides: Any) -> dict[str, Any]:
         gradient_steps=1,
         learning_starts=100,
         batch_size=32,
-        ensemble_kwargs=dict(hidden_sizes=(16, 16), trainer_kwargs=dict(max_epochs=3, min_steps=0)),
+        hidden_sizes=(16, 16),
+        max_epochs=3,
+        trainer_kwargs=dict(min_steps=0),
         policy_kwargs=dict(net_arch=[16, 16]),
         seed=0,
     )
@@ -280,22 +282,25 @@ class TestCLI:
         out = tmp_path / "run"
         argv = [
             "train", "mbpo", "--env", "Pendulum-v1", "--steps", "200", "--seed", "0",
-            "--out", str(out), "--eval-freq", "100", "--eval-episodes", "1",
+            "--out", str(out), "--epoch-length", "100", "--eval-episodes", "1",
             "--gradient-steps", "1", "--learning-starts", "100", "--batch-size", "32",
             "--rollout-schedule", "1", "--rollout-batch-size", "32", "--model-train-freq", "100",
-            "--num-members", "2", "--num-elites", "1", "--model-hidden", "8",
-            "--model-max-epochs", "2", "--net-arch", "8", "--target-entropy", "-0.05",
+            "--ensemble-size", "2", "--elites", "1", "--hidden", "8",
+            "--max-epochs", "2", "--net-arch", "8", "--target-entropy", "-0.05", "--no-progress",
         ]  # fmt: skip
         assert main(argv) == 0
-        for name in ("config.json", "progress.csv", "progress.json", "learning_curve.png"):
+        for name in ("config.json", "progress.csv", "progress.json", "learning_curve.png",
+                     "summary.json", "agent.zip"):  # fmt: skip
             assert (out / name).is_file(), name
-        assert (out / "sb3" / "progress.csv").is_file() and (out / "model.zip").is_file()
+        assert (out / "sb3" / "progress.csv").is_file()
         rows = json.loads((out / "progress.json").read_text())
-        assert [r["env_steps"] for r in rows] == [0, 100, 200]
+        assert [(r["epoch"], r["env_steps"]) for r in rows] == [(0, 100), (1, 200)]
         assert all(np.isfinite(r["return"]) for r in rows)
-        assert "model_holdout_nll" in rows[-1] and "model_rollout_length" in rows[-1]
-        loaded = MBPO.load(out / "model.zip")
+        assert "model/holdout_nll" in rows[-1] and "model/rollout_length" in rows[-1]
+        loaded = MBPO.load(out / "agent.zip")
         assert isinstance(loaded, MBPO) and loaded.target_entropy == pytest.approx(-0.05)
+        config = json.loads((out / "config.json").read_text())
+        assert config == loaded.config.to_dict() and config["model"]["num_members"] == 2
 
 
 def test_vec_normalize_env_runs() -> None:

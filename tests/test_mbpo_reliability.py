@@ -22,12 +22,10 @@ import pytest
 import torch
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import KVWriter, Logger
-from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.noise import ActionNoise
 from test_mbpo import tiny
 
 from sb3_mbrl import MBPO
-from sb3_mbrl.cli import EvalRowsCallback
 from torchrl_mbrl.checks import NonFiniteError
 from torchrl_mbrl.io import CheckpointError, save_checkpoint
 from torchrl_mbrl.models import DynamicsModel
@@ -262,69 +260,71 @@ class TestAtomicSave:
 
 
 CLI_ARGS = [
-    "--env", "Pendulum-v1", "--steps", "300", "--seed", "0", "--eval-freq", "100",
+    "--env", "Pendulum-v1", "--steps", "300", "--seed", "0", "--epoch-length", "100",
     "--eval-episodes", "1", "--gradient-steps", "1", "--learning-starts", "100",
     "--batch-size", "32", "--rollout-schedule", "1", "--rollout-batch-size", "32",
-    "--model-train-freq", "100", "--num-members", "2", "--num-elites", "1",
-    "--model-hidden", "8", "--model-max-epochs", "2", "--net-arch", "8",
+    "--model-train-freq", "100", "--ensemble-size", "2", "--elites", "1",
+    "--hidden", "8", "--max-epochs", "2", "--net-arch", "8", "--no-progress",
 ]  # fmt: skip
 
 
 def _fault_in_training_env(
     monkeypatch: pytest.MonkeyPatch, step: int, kind: str | Callable[[], None]
 ) -> None:
-    """The CLI's training env (seed 0; the eval env has seed 10000) gets a FaultAt."""
-    import torchrl_mbrl.envs
+    """The CLI's training env (the first one it builds; then the evaluation env) gets a
+    FaultAt."""
+    import torchrl_mbrl.envs.wrappers
 
-    make_env = torchrl_mbrl.envs.make_env
+    make_env, built = torchrl_mbrl.envs.wrappers.make_env, []
 
     def faulty(env_id: str, seed: int | None = None, **kwargs: Any) -> gym.Env:
         env = make_env(env_id, seed=seed, **kwargs)
-        return FaultAt(env, step, kind) if seed == 0 else env
+        built.append(env)
+        return FaultAt(env, step, kind) if len(built) == 1 else env
 
-    monkeypatch.setattr(torchrl_mbrl.envs, "make_env", faulty)
+    monkeypatch.setattr(torchrl_mbrl.envs.wrappers, "make_env", faulty)
 
 
 class TestCLIRunDirectory:
     def test_checkpoint_at_every_evaluation_and_atomic_summary(self, tmp_path: Path) -> None:
-        from sb3_mbrl.cli import cli_main
+        from sb3_mbrl.mbpo import cli_main
 
         out = tmp_path / "run"
         argv = [*CLI_ARGS, "--steps", "200", "--out", str(out), "--on-nonfinite", "drop"]
         assert cli_main(argv) == 0
         rows = json.loads((out / "progress.json").read_text())
-        assert [r["env_steps"] for r in rows] == [0, 100, 200]
+        assert [r["env_steps"] for r in rows] == [100, 200]
         assert all(r["nonfinite_dropped"] == 0 for r in rows)
         summary = json.loads((out / "summary.json").read_text())
         assert summary["env_steps"] == 200
-        loaded = MBPO.load(out / "model.zip")
+        loaded = MBPO.load(out / "agent.zip")
         assert loaded.num_timesteps == 200 and loaded.on_nonfinite == "drop"
         assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
 
     def test_env_crash_leaves_last_checkpoint(
         self, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
     ) -> None:
-        from sb3_mbrl.cli import cli_main
+        from sb3_mbrl.mbpo import cli_main
 
         _fault_in_training_env(monkeypatch, 150, "raise")
         out = tmp_path / "run"
         with pytest.raises(RuntimeError, match="simulated env crash at step 150"):
             cli_main([*CLI_ARGS, "--out", str(out)])
         rows = json.loads((out / "progress.json").read_text())
-        assert [r["env_steps"] for r in rows] == [0, 100]
-        loaded = MBPO.load(out / "model.zip", env="Pendulum-v1")
-        assert loaded.num_timesteps == 100
-        assert not (out / "summary.json").exists()
+        assert [r["env_steps"] for r in rows] == [100]
+        loaded = MBPO.load(out / "agent.zip", env="Pendulum-v1")
+        assert loaded.num_timesteps == 100  # the epoch-end checkpoint (mid-episode)
+        assert json.loads((out / "summary.json").read_text())["env_steps"] == 100
 
     def test_failing_checkpoint_write_keeps_previous(
         self, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
     ) -> None:
-        from sb3_mbrl.cli import cli_main
+        from sb3_mbrl.mbpo import cli_main
 
         replace, saves = os.replace, []
 
         def full_at_second_model_save(src: Any, dst: Any) -> None:
-            if Path(dst).name == "model.zip":
+            if Path(dst).name == "agent.zip":
                 saves.append(dst)
                 if len(saves) >= 2:
                     raise OSError(errno.ENOSPC, "No space left on device")
@@ -335,27 +335,19 @@ class TestCLIRunDirectory:
         with pytest.raises(OSError, match="No space left"):
             cli_main([*CLI_ARGS, "--out", str(out)])
         monkeypatch.undo()
-        assert MBPO.load(out / "model.zip").num_timesteps == 0  # the checkpoint before
+        assert MBPO.load(out / "agent.zip").num_timesteps == 100  # the checkpoint before
         assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
 
     def test_dead_run_dir_found_at_next_evaluation(
         self, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
     ) -> None:
-        from sb3_mbrl.cli import cli_main
+        from sb3_mbrl.mbpo import cli_main
 
         out = tmp_path / "run"
         _fault_in_training_env(monkeypatch, 50, lambda: _kill_dir(out))
-        with pytest.raises(OSError, match=r"not writable.*env step 100; the run stops here"):
+        with pytest.raises(OSError, match=r"not writable.*env step 100\); the run stops here"):
             cli_main([*CLI_ARGS, "--out", str(out)])
 
-    def test_eval_callback_without_checkpoint_saves_nothing(self, tmp_path: Path) -> None:
-        from torchrl_mbrl.experiment import RunLogger
-
-        model = MBPO("MlpPolicy", "Pendulum-v1", **tiny(learning_starts=1000))
-        eval_env = Monitor(gym.wrappers.TimeLimit(gym.make("Pendulum-v1"), 20))
-        cb = EvalRowsCallback(eval_env, RunLogger(tmp_path), 50, 1, plot=False)
-        model.learn(60, callback=cb)
-        assert not (tmp_path / "model.zip").exists()
 
 
 def _kill_dir(path: Path) -> None:

@@ -77,7 +77,8 @@ class TestSACSignature:
         mbpo = list(inspect.signature(MBPO.__init__).parameters.values())
         assert [p.name for p in mbpo[: len(sac)]] == [p.name for p in sac]
         assert all(p.kind == p.POSITIONAL_OR_KEYWORD for p in mbpo[: len(sac)])
-        assert all(p.kind == p.KEYWORD_ONLY for p in mbpo[len(sac) :])
+        # then MBPO's keyword-only arguments and the config overrides (**overrides)
+        assert all(p.kind in (p.KEYWORD_ONLY, p.VAR_KEYWORD) for p in mbpo[len(sac) :])
         model = MBPO("MlpPolicy", "Pendulum-v1", 1e-3, 5000, **tiny(policy_kwargs=None))
         assert model.learning_rate == 1e-3 and model.buffer_size == 5000
 

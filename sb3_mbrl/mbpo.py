@@ -662,6 +662,7 @@ class MBPO(RunDirMixin, SAC):
         self._session_start: tuple[float, float] | None = None
         self._resumed = False  # loaded from a checkpoint: learn() continues its count
         self._fresh_episode = False  # the env was just reset by _restart_episode
+        self._episode_ended = False  # the last env step ended an episode (n_envs == 1)
         self._stream_seeds = _stream_seeds(seed)
 
         if replay_buffer_class is MixedReplayBuffer:
@@ -829,8 +830,7 @@ class MBPO(RunDirMixin, SAC):
         # env starts a new episode: this run and the resumed one both start it by a reset
         # with the same seed. Mid-episode (or with n_envs > 1) the epoch's checkpoint is
         # followed by an exact one at the first episode end, unless the next epoch ends first.
-        starts = self._last_episode_starts
-        boundary = self.n_envs == 1 and starts is not None and bool(np.asarray(starts)[0])
+        boundary = self.n_envs == 1 and self._episode_ended
         epochs = self.num_timesteps // self.epoch_length
         if epochs > self._epochs_logged:
             self._log_epochs(epochs)
@@ -852,7 +852,7 @@ class MBPO(RunDirMixin, SAC):
         self._last_episode_starts = np.ones((self.env.num_envs,), dtype=bool)
         if self._vec_normalize_env is not None:
             self._last_original_obs = self._vec_normalize_env.get_original_obs()
-        self._fresh_episode = True
+        self._fresh_episode, self._episode_ended = True, False
 
     def _elapsed(self) -> tuple[float, float]:
         wall, cpu = self._time_spent
@@ -865,6 +865,7 @@ class MBPO(RunDirMixin, SAC):
         self, infos: list[dict[str, Any]], dones: np.ndarray | None = None
     ) -> None:
         super()._update_info_buffer(infos, dones)
+        self._episode_ended = dones is not None and bool(np.asarray(dones).all())
         for i, info in enumerate(infos):
             episode = info.get("episode")
             if (dones is None or dones[i]) and isinstance(episode, dict) and "r" in episode:

@@ -179,7 +179,7 @@ class TestNonFiniteAtCollection:
         assert np.isfinite(model.replay_buffer.rewards[: model.replay_buffer.size()]).all()
 
     def test_bad_option_refused(self) -> None:
-        with pytest.raises(ValueError, match="on_nonfinite must be 'raise' or 'drop'"):
+        with pytest.raises(ValueError, match=r"on_nonfinite must be one of \('raise', 'drop'\)"):
             MBPO("MlpPolicy", "Pendulum-v1", on_nonfinite="skip", **tiny())
 
 

@@ -261,10 +261,10 @@ class MBPOConfig(Config):
                      "model_retain_epochs"):  # fmt: skip
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}.")
-        if not 1 <= self.model.num_elites <= self.model.num_members:
+        if self.model.num_elites < 1 or self.model.num_members < 1:
             raise ValueError(
-                f"need 1 <= num_elites <= num_members, got {self.model.num_elites} and "
-                f"{self.model.num_members}."
+                f"need num_members >= 1 and num_elites >= 1 (capped at num_members), got "
+                f"{self.model.num_members} and {self.model.num_elites}."
             )
         if not 0.0 <= self.real_ratio <= 1.0:
             raise ValueError(f"real_ratio must be in [0, 1], got {self.real_ratio}.")
@@ -479,74 +479,94 @@ class MBPO(RunDirMixin, SAC):
     Actions: the replay buffer and the SAC networks work in the [-1, 1] scale; the dynamics
     model and the task work in the env's own units (flattened for multi-dimensional Boxes).
 
+    Configuration: every default lives in :class:`MBPOConfig` (MBPO's options, the ensemble's
+    :class:`~torchrl_mbrl.models.config.EnsembleConfig` and SAC's :class:`SACOptions`). A
+    bare ``MBPO(policy, env)`` uses ``MBPOConfig.for_env(env_id)``: the env id's preset
+    (``InvertedPendulum-v5``, ``Hopper-v5``, ``FetchReach-v4``) when there is one, else the
+    defaults, as ``mbrl train mbpo --env ID`` does. SAC's parameters that the config holds
+    default to ``None`` in the signature, meaning "the config's value"; any of them given here
+    (positionally or by name) and any config field given by its flat name in
+    ``**overrides`` override the config. :attr:`config` is the resolved config.
+
+    Runs: :meth:`learn` logs one row per epoch to :attr:`history`; with ``out_dir`` the run
+    directory holds ``config.json``, ``progress.csv``/``progress.json``,
+    ``learning_curve.png``, ``summary.json`` and the checkpoint ``agent.zip`` (with the real
+    replay buffer, the model pool and every generator's state), and
+    ``MBPO.load(run_dir).learn(n)`` continues the run (see :meth:`learn`). Random streams:
+    SB3 seeds its own (``set_random_seed``, as SAC); MBPO's branch sampling, dynamics model,
+    termination model, evaluation episodes and episode resets each get a seed of
+    ``spawn_seeds(seed, ...)``.
+
     :param policy: The policy model to use (``"MlpPolicy"``, ``"MultiInputPolicy"`` or a
         ``SACPolicy`` subclass)
     :param env: The environment to learn from (a gym env, a VecEnv, or an id; ids are built
         with :func:`torchrl_mbrl.envs.make_env`, which applies the task's make kwargs and
         flattens goal dicts unless the policy is ``"MultiInputPolicy"``)
-    :param learning_rate: SAC learning rate (default 3e-4)
-    :param buffer_size: Real replay buffer size (default 1_000_000)
+    :param learning_rate: SAC learning rate (config: 3e-4)
+    :param buffer_size: Real replay buffer size (config: 1_000_000)
     :param learning_starts: Random-action steps before SAC updates and the first model fit
-        (default 100)
-    :param batch_size: SAC minibatch size (default 256)
-    :param tau: Polyak coefficient (default 0.005)
-    :param gamma: Discount factor (default 0.99)
+        (config: 100)
+    :param batch_size: SAC minibatch size (config: 256)
+    :param tau: Polyak coefficient (config: 0.005)
+    :param gamma: Discount factor (config: 0.99)
     :param train_freq: Update every ``train_freq`` env steps (default 1)
-    :param gradient_steps: SAC updates per ``train_freq`` (default 20, MBPO's update-to-data
+    :param gradient_steps: SAC updates per ``train_freq`` (config: 20, MBPO's update-to-data
         ratio; SB3's SAC default is 1)
     :param action_noise: Action noise for exploration (as SAC)
-    :param replay_buffer_class: The real buffer's class (as SAC; default: chosen as SAC does)
+    :param replay_buffer_class: The real buffer's class (as SAC; default: chosen as SAC does,
+        ``HerReplayBuffer`` with the config's ``her=True``)
     :param replay_buffer_kwargs: Keyword arguments for the real buffer (as SAC)
     :param optimize_memory_usage: As SAC (passed to the real buffer)
     :param n_steps: n-step returns for the real rows (as SAC)
     :param ent_coef: As SAC (default ``"auto"``)
     :param target_update_interval: As SAC (default 1)
-    :param target_entropy: As SAC (default ``"auto"``)
+    :param target_entropy: As SAC (config: ``None``, i.e. ``"auto"``)
     :param use_sde: As SAC (default False)
     :param sde_sample_freq: As SAC (default -1)
     :param use_sde_at_warmup: As SAC (default False)
     :param stats_window_size: As SAC (default 100)
     :param tensorboard_log: As SAC
-    :param policy_kwargs: As SAC
+    :param policy_kwargs: As SAC (its ``net_arch`` wins over the config's ``net_arch``)
     :param verbose: As SAC
-    :param seed: As SAC; also seeds the dynamics model and the branch sampling
+    :param seed: As SAC; also the root of MBPO's own random streams
     :param device: As SAC; the dynamics model, the termination model and the pool live there
-    :param rollout_schedule: ``(min_epoch, max_epoch, min_length, max_length)``: the branch
-        length rises linearly from ``min_length`` at ``min_epoch`` to ``max_length`` at
-        ``max_epoch``, with ``epoch = num_timesteps // epoch_length`` (default
-        ``(20, 150, 1, 15)``, the paper's Hopper schedule; a plain ``int`` fixes the length)
-    :param epoch_length: Env steps per MBPO epoch (default 1000)
-    :param model_train_freq: Fit the model and generate new branches every this many env steps
-        (default 250)
-    :param rollout_batch_size: Number of branches started per model rollout (default 100_000;
-        see the small-data rule)
-    :param real_ratio: Fraction of every SAC minibatch drawn from real data (default 0.05)
-    :param model_retain_epochs: The model pool holds the branches of this many epochs
-        (default 1)
-    :param num_members: Ensemble size (default 7)
-    :param num_elites: Elite members used for branch rollouts (default 5)
-    :param ensemble_kwargs: Extra keyword arguments for the ``DynamicsModel`` (e.g.
-        ``hidden_sizes``, ``trainer_kwargs`` such as ``max_epochs``/``patience``, and
-        ``ensemble_kwargs`` for the ``GaussianEnsemble``)
+    :param config: The :class:`MBPOConfig` (default ``MBPOConfig.for_env(env_id)``)
+    :param out_dir: Run directory to write (default: none)
     :param termination_fn: ``(obs, action, next_obs) -> bool [...]`` in env units, batched
         torch, on the flat vector of :attr:`obs_keys`' vector entries; or a ``Task``.
         Default: the registered task of the env's id, else a learned termination model
-    :param termination_kwargs: Extra keyword arguments for the learned
-        :class:`~torchrl_mbrl.models.TerminationModel` (``threshold``, ``steps``, ...)
-    :param model_fit_kwargs: Extra keyword arguments for ``DynamicsModel.fit`` at each refit
-    :param rollout_disagreement_threshold: EXTENSION, NOT ORIGINAL MBPO (default ``None``:
-        off). When set, a branch also stops at a step whose ensemble disagreement, the mean
-        over output dims of ``epistemic_var / aleatoric_var`` of the next-state prediction,
-        exceeds this value; the transition is not stored. The schedule's length stays the cap
     :param dynamics_model_class: Class of the dynamics model (default
         :class:`torchrl_mbrl.models.DynamicsModel`; same constructor/``fit``/``sample`` contract)
-    :param on_nonfinite: What a real transition with a NaN/inf observation, next observation
-        (the ``terminal_observation`` at episode ends), reward or action does, checked when it
-        is collected, before SB3 stores it: ``"raise"`` (default) stops with a
-        :class:`torchrl_mbrl.checks.NonFiniteError` naming the env id, the env step and the
-        field; ``"drop"`` drops it, counted under ``rollout/nonfinite_dropped`` (with several
-        envs, the whole VecEnv step is dropped: SB3 buffers store one row per env per step)
-    :param small_data_scaling: Apply the small-data rule above (default True)
+    :param ensemble_kwargs: Deprecated: ``hidden_sizes``/``trainer_kwargs`` go to the config's
+        ``model``, other keys to ``dynamics_kwargs``
+    :param overrides: :class:`MBPOConfig` fields by their flat names, among them
+        ``rollout_schedule`` (``(min_epoch, max_epoch, min_length, max_length)``: the branch
+        length rises linearly from ``min_length`` at ``min_epoch`` to ``max_length`` at
+        ``max_epoch``, with ``epoch = num_timesteps // epoch_length``; one int fixes it;
+        default ``(20, 150, 1, 15)``, the MBPO authors' Hopper schedule), ``epoch_length``
+        (1000), ``model_train_freq`` (250), ``rollout_batch_size`` (100_000; see the
+        small-data rule), ``real_ratio`` (0.05), ``model_retain_epochs`` (1),
+        ``num_members`` (7), ``num_elites`` (5), ``hidden_sizes``, ``max_epochs``,
+        ``termination_kwargs`` (for the learned
+        :class:`~torchrl_mbrl.models.TerminationModel`), ``model_fit_kwargs`` (for
+        ``DynamicsModel.fit``), ``rollout_disagreement_threshold`` (EXTENSION, NOT ORIGINAL
+        MBPO, default ``None``: off; when set, a branch also stops at a step whose ensemble
+        disagreement, the mean over output dims of ``epistemic_var / aleatoric_var`` of the
+        next-state prediction, exceeds it; the transition is not stored),
+        ``on_nonfinite`` (what a real transition with a NaN/inf observation, next
+        observation, reward or action does, checked before SB3 stores it: ``"raise"``
+        (default) stops with a :class:`torchrl_mbrl.checks.NonFiniteError` naming the env id,
+        the env step and the field; ``"drop"`` drops it, counted under
+        ``rollout/nonfinite_dropped``; with several envs the whole VecEnv step is dropped),
+        ``small_data_scaling`` (the rule above; default True), ``eval_episodes`` (5),
+        ``steps`` (100_000, ``learn()``'s default budget), ``model_based`` (False: the SAC
+        baseline)
+
+    Examples:
+        >>> agent = MBPO("MlpPolicy", "Pendulum-v1", num_members=3, num_elites=2, seed=0)
+        >>> agent.config.model.num_members, agent.gradient_steps, agent.rollout_schedule
+        (3, 20, (20, 150, 1, 15))
+        >>> agent.learn(300).history  # doctest: +SKIP
     """
 
     def __init__(
@@ -633,7 +653,7 @@ class MBPO(RunDirMixin, SAC):
         self.real_ratio = float(cfg.real_ratio)
         self.model_retain_epochs = int(cfg.model_retain_epochs)
         self.num_members = int(cfg.model.num_members)
-        self.num_elites = int(cfg.model.num_elites)
+        self.num_elites = min(int(cfg.model.num_elites), self.num_members)  # as EnsembleConfig
         self.ensemble_kwargs = cfg.dynamics_model_kwargs()  # the DynamicsModel's other keywords
         self.termination_fn = termination_fn
         self.termination_kwargs = dict(cfg.termination_kwargs)

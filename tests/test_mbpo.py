@@ -35,6 +35,7 @@ def tiny(**overrides: Any) -> dict[str, Any]:
         max_epochs=3,
         trainer_kwargs=dict(min_steps=0),
         policy_kwargs=dict(net_arch=[16, 16]),
+        eval_episodes=0,  # epoch rows from the training episodes: no evaluation env
         seed=0,
     )
     kwargs.update(overrides)

@@ -1,5 +1,8 @@
 """MBPO vs SAC, both with ``MultiInputPolicy`` + ``HerReplayBuffer``, on FetchReach-v4 (sparse).
 
+Both agents are ``MBPO("MultiInputPolicy", "FetchReach-v4")`` (the env's preset); the SAC + HER
+baseline is the same config with ``model_based=False`` and SB3's one update per env step.
+
 The goal dict goes to the policy as it is; MBPO's dynamics model predicts ``observation`` and
 ``achieved_goal`` (``desired_goal`` is carried unchanged through a branch) and scores model
 transitions with the env's own vectorised ``compute_reward``. HER relabels the real fraction
@@ -21,7 +24,6 @@ from typing import Any
 import gymnasium as gym
 import gymnasium_robotics
 import numpy as np
-from stable_baselines3 import SAC, HerReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_mbrl import MBPO
@@ -57,28 +59,16 @@ class Evaluate(BaseCallback):
 
 
 def make_agent(algo: str, seed: int) -> Any:
-    env = gym.make(ENV_ID)
-    common: dict[str, Any] = dict(
-        replay_buffer_class=HerReplayBuffer,
-        replay_buffer_kwargs=dict(n_sampled_goal=4, goal_selection_strategy="future"),
-        learning_starts=500,
-        gamma=0.95,
-        seed=seed,
-    )
+    # MBPO: the FetchReach-v4 preset (MultiInputPolicy + HER, gamma 0.95, 500 random steps, 10
+    # updates per step, 1-step branches, 20,000 per 250 steps, a 3 x 200 ensemble capped at 50
+    # epochs). SAC + HER: the same real-data settings with SB3's 1 update per step. The success
+    # rate is measured below, so the agents' own per-epoch evaluation is off.
     if algo == "sac":
-        return SAC("MultiInputPolicy", env, **common)
-    return MBPO(
-        "MultiInputPolicy",
-        env,
-        gradient_steps=10,
-        rollout_schedule=1,
-        rollout_batch_size=20_000,
-        model_train_freq=250,
-        epoch_length=250,
-        ensemble_kwargs=dict(hidden_sizes=(200, 200, 200), trainer_kwargs=dict(max_epochs=50)),
-        small_data_scaling=False,
-        **common,
-    )
+        return MBPO(
+            "MultiInputPolicy", ENV_ID, seed=seed, model_based=False, gradient_steps=1,
+            eval_episodes=0,
+        )  # fmt: skip
+    return MBPO("MultiInputPolicy", ENV_ID, seed=seed, eval_episodes=0)
 
 
 if __name__ == "__main__":

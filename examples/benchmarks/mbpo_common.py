@@ -1,7 +1,9 @@
 """Shared driver of the MBPO benchmarks: MBPO vs SAC (defaults) vs SAC (MBPO's gradient_steps).
 
-Each run goes through ``mbrl train mbpo`` (:func:`sb3_mbrl.cli.cli_main`), so a benchmark run
-directory is exactly a CLI run directory (``progress.csv``, ``learning_curve.png``, SB3 logs).
+Each run goes through ``mbrl train mbpo`` (:func:`sb3_mbrl.mbpo.cli_main`), so a benchmark run
+directory is exactly a CLI run directory (``progress.csv``, ``learning_curve.png``, SB3 logs),
+with one row per MBPO epoch. The benchmark scripts load this file by its path
+(``runpy.run_path``), so they run from any folder.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from sb3_mbrl.cli import cli_main
+from sb3_mbrl.mbpo import cli_main
 
 
 def run_variants(
@@ -23,17 +25,17 @@ def run_variants(
     seeds: Sequence[int],
     variants: dict[str, list[str]],
     out_root: Path,
-    eval_freq: int,
     eval_episodes: int = 5,
 ) -> list[dict[str, Any]]:
-    """Run every variant for every seed (seed-major order, so partial results stay paired)."""
+    """Run every variant (extra ``mbrl train mbpo`` flags over the env's preset) for every
+    seed (seed-major order, so partial results stay paired)."""
     results = []
     for seed in seeds:
         for name, extra in variants.items():
             out = out_root / name / f"seed{seed}"
             argv = [
                 "--env", env_id, "--steps", str(steps), "--seed", str(seed), "--out", str(out),
-                "--eval-freq", str(eval_freq), "--eval-episodes", str(eval_episodes), *extra,
+                "--eval-episodes", str(eval_episodes), "--no-progress", *extra,
             ]  # fmt: skip
             print(f"== {name} seed {seed}: mbrl train mbpo {' '.join(argv)}", flush=True)
             cli_main(argv)
@@ -62,16 +64,17 @@ def markdown_table(
     results: list[dict[str, Any]], at_steps: int, threshold: float | None = None
 ) -> str:
     """Per-run table: return at ``at_steps``, best, first step >= threshold, time/1k steps."""
-    head = "| variant | seed | env steps | return @ {s} | best return | {t}train s / 1k steps |"
+    head = "| variant | seed | env steps | return @ {s} | best return | {t}wall s / 1k steps |"
     head = head.format(s=at_steps, t=f"first step >= {threshold:g} | " if threshold else "")
     cols = head.count("|") - 1
     lines = [head, "|" + "---|" * cols]
     for r in results:
-        per_k = 1000.0 * r["train_time_s"] / max(r["env_steps"], 1)
-        ret = return_at(r["rows"], at_steps)
+        steps = r["env_steps"] or 0
+        per_k = 1000.0 * (r["wall_time_s"] or 0.0) / max(steps, 1)
+        ret, best = return_at(r["rows"], at_steps), r["best_return"]
         cells = [
-            r["variant"], str(r["seed"]), str(r["env_steps"]),
-            "n/a" if ret is None else f"{ret:.1f}", f"{r['best_return']:.1f}",
+            r["variant"], str(r["seed"]), str(steps),
+            "n/a" if ret is None else f"{ret:.1f}", "n/a" if best is None else f"{best:.1f}",
         ]  # fmt: skip
         if threshold is not None:
             cells.append(str(first_step_at(r["rows"], threshold) or "not reached"))

@@ -1,9 +1,10 @@
 """MBPO vs SAC on Hopper-v5 (target: >= 2,000 by 50,000 env steps).
 
-- ``mbpo``: the paper's Hopper configuration (20 SAC updates per step, rollout length
-  scheduled 1 -> 15 over epochs 20 -> 100, 5,000 random steps first, 95 % model data per
-  minibatch), except ``rollout_batch_size`` 20,000 (paper 100,000) and a 50-epoch cap per model
-  fit, to fit a CPU;
+- ``mbpo``: the ``Hopper-v5`` preset, the MBPO authors' Hopper configuration (20 SAC updates
+  per step, rollout length scheduled 1 -> 15 over epochs 20 -> 150, 5,000 random steps first,
+  95 % model data per minibatch), except ``rollout_batch_size`` 20,000 (paper 100,000) and a
+  50-epoch cap per model fit, to fit a CPU; ``mbpo_s100``: the same with the schedule
+  (20, 100, 1, 15) of the recorded runs;
 - ``sac_same_g``: SAC with ``gradient_steps=20`` and ``learning_starts=5000``;
 - ``sac_default``: SB3 SAC defaults.
 
@@ -15,35 +16,38 @@ file records the partial curves that fitted.
 from __future__ import annotations
 
 import argparse
+import runpy
 from pathlib import Path
 
-from mbpo_common import machine, markdown_table, run_variants, stamp
+_COMMON = runpy.run_path(str(Path(__file__).with_name("mbpo_common.py")))  # from any folder
 
+# Flags over the Hopper-v5 preset (MBPOConfig.presets: the MBPO authors' Hopper configuration,
+# schedule (20, 150, 1, 15), 20 updates per step, 5,000 random steps, with 20,000 branches per
+# refit and a 50-epoch cap per fit).
 VARIANTS = {
-    "mbpo": [
-        "--algo", "mbpo", "--gradient-steps", "20", "--learning-starts", "5000",
-        "--rollout-schedule", "20", "100", "1", "15", "--rollout-batch-size", "20000",
-        "--model-train-freq", "250", "--model-max-epochs", "50",
-    ],
-    "sac_same_g": ["--algo", "sac", "--gradient-steps", "20", "--learning-starts", "5000"],
-    "sac_default": ["--algo", "sac"],
+    "mbpo": [],
+    # the recorded runs (results/mbpo_hopper.md) used the schedule (20, 100, 1, 15)
+    "mbpo_s100": ["--rollout-schedule", "20", "100", "1", "15"],
+    "sac_same_g": ["--algo", "sac"],
+    "sac_default": ["--algo", "sac", "--gradient-steps", "1", "--learning-starts", "100"],
 }  # fmt: skip
 
 if __name__ == "__main__":
     p = argparse.ArgumentParser()
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
     p.add_argument("--steps", type=int, default=50_000)
-    p.add_argument("--variants", nargs="+", default=list(VARIANTS))
-    p.add_argument("--eval-freq", type=int, default=1000)
+    p.add_argument(
+        "--variants", nargs="+", default=["mbpo", "sac_same_g", "sac_default"],
+        choices=list(VARIANTS),
+    )  # fmt: skip
     p.add_argument("--out", default="runs/bench_mbpo_hopper")
     args = p.parse_args()
-    print(f"{stamp()} on {machine()}")
-    results = run_variants(
+    print(f"{_COMMON['stamp']()} on {_COMMON['machine']()}")
+    results = _COMMON["run_variants"](
         "Hopper-v5",
         args.steps,
         args.seeds,
         {k: VARIANTS[k] for k in args.variants},
         Path(args.out),
-        eval_freq=args.eval_freq,
     )
-    print(markdown_table(results, args.steps, threshold=2000))
+    print(_COMMON["markdown_table"](results, args.steps, threshold=2000))

@@ -1,7 +1,7 @@
 """MBPO vs SAC on InvertedPendulum-v5 at 3,000 env steps.
 
-Variants (same seeds, same env steps, same evaluation: 5 deterministic episodes every 500
-steps on a separately seeded env). Default set:
+Variants (same seeds, same env steps, same evaluation: 5 deterministic episodes at every
+epoch's end, on a separately seeded env). Default set:
 
 - ``mbpo_paper``: MBPO with the MBPO paper's InvertedPendulum configuration - 10 SAC updates
   per env step, 500 random steps, rollout length 1, 100,000 branches every 250 steps (the
@@ -23,49 +23,31 @@ Writes ``results.json`` under ``--out`` and prints a markdown table.
 from __future__ import annotations
 
 import argparse
+import runpy
 from pathlib import Path
 
-from mbpo_common import machine, markdown_table, run_variants, stamp
+_COMMON = runpy.run_path(str(Path(__file__).with_name("mbpo_common.py")))  # from any folder
 
-G = "10"
-# MBPO and its same-update baseline share smaller actor/critic nets ([64, 64], SB3's default is
-# [256, 256]) so that 10 updates per env step fit a shared 2-core CPU; sac_default keeps
-# every SB3 default.
-NET = ["--net-arch", "64", "64"]
+# Flags over the InvertedPendulum-v5 preset (MBPOConfig.presets: the paper's configuration with
+# [64, 64] SAC nets, a 3 x 200 ensemble capped at 50 epochs, target entropy -0.05, 500 random
+# steps, 10 updates per step), so `mbpo_paper` is the preset itself.
+# SB3's "auto" target entropy, -dim(A) = -1.0 here (a "none" flag cannot undo a preset's value)
+AUTO_ENTROPY = ["--target-entropy", "-1"]
 VARIANTS = {
-    "mbpo": [
-        "--algo", "mbpo", "--gradient-steps", G, "--learning-starts", "500",
-        "--rollout-schedule", "1", "--rollout-batch-size", "5000", "--model-train-freq", "250",
-        "--model-hidden", "200", "200", "200", "--model-max-epochs", "50", *NET,
+    "mbpo_paper": [],
+    "sac_same_g_te": ["--algo", "sac"],
+    "sac_default": [
+        "--algo", "sac", "--gradient-steps", "1", "--learning-starts", "100",
+        "--net-arch", "256", "256", *AUTO_ENTROPY,
     ],
-    "sac_same_g": ["--algo", "sac", "--gradient-steps", G, "--learning-starts", "500", *NET],
-    "sac_default": ["--algo", "sac"],
-    # MBPO's published InvertedPendulum configuration sets SAC's target entropy to -0.05
-    # (SB3's "auto" is -dim(A) = -1); the SAC baseline gets the same value.
-    "mbpo_te": [
-        "--algo", "mbpo", "--gradient-steps", G, "--learning-starts", "500",
-        "--rollout-schedule", "1", "--rollout-batch-size", "5000", "--model-train-freq", "250",
-        "--model-hidden", "200", "200", "200", "--model-max-epochs", "50", *NET,
-        "--target-entropy", "-0.05",
-    ],
-    # ... and 100,000 one-step branches per refit with a 250-step epoch (the model pool
-    # holds the latest refit's branches only), as in that configuration
-    "mbpo_paper": [
-        "--algo", "mbpo", "--gradient-steps", G, "--learning-starts", "500",
-        "--rollout-schedule", "1", "--rollout-batch-size", "100000", "--model-train-freq", "250",
-        "--epoch-length", "250", "--model-hidden", "200", "200", "200",
-        "--model-max-epochs", "50", *NET, "--target-entropy", "-0.05",
-    ],
-    "sac_same_g_te": [
-        "--algo", "sac", "--gradient-steps", G, "--learning-starts", "500", *NET,
-        "--target-entropy", "-0.05",
-    ],
+    # the first recorded runs: 5,000 branches per refit, 1,000-step epochs
+    "mbpo_te": ["--rollout-batch-size", "5000", "--epoch-length", "1000"],
+    "mbpo": ["--rollout-batch-size", "5000", "--epoch-length", "1000", *AUTO_ENTROPY],
+    "sac_same_g": ["--algo", "sac", *AUTO_ENTROPY],
     # EXTENSION, not original MBPO: 5-step branches cut where the ensemble disagrees
     "mbpo_disagreement": [
-        "--algo", "mbpo", "--gradient-steps", G, "--learning-starts", "500",
-        "--rollout-schedule", "5", "--rollout-batch-size", "5000", "--model-train-freq", "250",
-        "--model-hidden", "200", "200", "200", "--model-max-epochs", "50",
-        "--rollout-disagreement-threshold", "1.0", *NET,
+        "--rollout-schedule", "5", "--rollout-batch-size", "5000", "--epoch-length", "1000",
+        "--rollout-disagreement-threshold", "1.0", *AUTO_ENTROPY,
     ],
 }  # fmt: skip
 DEFAULT_VARIANTS = ["mbpo_paper", "sac_same_g_te", "sac_default"]
@@ -77,13 +59,12 @@ if __name__ == "__main__":
     p.add_argument("--variants", nargs="+", default=DEFAULT_VARIANTS, choices=list(VARIANTS))
     p.add_argument("--out", default="runs/bench_mbpo_inverted_pendulum")
     args = p.parse_args()
-    print(f"{stamp()} on {machine()}")
-    results = run_variants(
+    print(f"{_COMMON['stamp']()} on {_COMMON['machine']()}")
+    results = _COMMON["run_variants"](
         "InvertedPendulum-v5",
         args.steps,
         args.seeds,
         {k: VARIANTS[k] for k in args.variants},
         Path(args.out),
-        eval_freq=500,
     )
-    print(markdown_table(results, args.steps, threshold=950))
+    print(_COMMON["markdown_table"](results, args.steps, threshold=950))

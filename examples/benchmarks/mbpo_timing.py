@@ -12,13 +12,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import runpy
 import time
+from pathlib import Path
 
-from mbpo_common import machine, stamp
 from stable_baselines3 import SAC
 
 from sb3_mbrl import MBPO
 from torchrl_mbrl.envs import make_env
+
+_COMMON = runpy.run_path(str(Path(__file__).with_name("mbpo_common.py")))  # from any folder
 
 if __name__ == "__main__":
     p = argparse.ArgumentParser()
@@ -32,7 +35,7 @@ if __name__ == "__main__":
     p.add_argument("--net-arch", type=int, nargs="+", default=[64, 64])
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()
-    print(f"{stamp()} on {machine()}")
+    print(f"{_COMMON['stamp']()} on {_COMMON['machine']()}")
     common = dict(
         gradient_steps=args.gradient_steps,
         learning_starts=args.learning_starts,
@@ -46,8 +49,10 @@ if __name__ == "__main__":
             rollout_schedule=args.rollout_length,
             rollout_batch_size=args.rollout_batch_size,
             model_train_freq=args.chunk,
-            ensemble_kwargs=dict(hidden_sizes=(200, 200, 200), trainer_kwargs=dict(max_epochs=50)),
+            hidden_sizes=(200, 200, 200),
+            max_epochs=50,
             small_data_scaling=False,  # time the configured sizes, as recorded
+            eval_episodes=0,  # no per-epoch evaluation inside the timed chunks
             **common,
         ),
         "sac": SAC("MlpPolicy", make_env(args.env, seed=args.seed), **common),

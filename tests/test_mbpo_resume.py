@@ -168,3 +168,26 @@ class TestHistory:
         agent = MBPO.load(run)
         assert not agent.config.model_based and agent._num_model_fits == 0
         assert [r["epoch"] for r in _rows(run)] == [0, 1]
+
+
+def test_sb3_mbrl_imports_only_the_ground_floor() -> None:
+    # `import sb3_mbrl` must not pull in torchrl/tensordict: MBPO's modules import only these
+    # torchrl_mbrl modules (never the torchrl env layer), each by its own module path
+    import ast
+
+    allowed = {
+        "torchrl_mbrl.checks", "torchrl_mbrl.config", "torchrl_mbrl.experiment",
+        "torchrl_mbrl.io", "torchrl_mbrl.models.config", "torchrl_mbrl.models.dynamics",
+        "torchrl_mbrl.models.termination", "torchrl_mbrl.envs.tasks",
+        "torchrl_mbrl.envs.wrappers",
+    }  # fmt: skip
+    root = Path(__file__).resolve().parents[1] / "sb3_mbrl"
+    found = set()
+    for path in root.glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module:
+                found.add(node.module)
+            elif isinstance(node, ast.Import):
+                found.update(alias.name for alias in node.names)
+    ours = {m for m in found if m.split(".")[0] in ("torchrl_mbrl", "torchrl", "tensordict")}
+    assert ours <= allowed, sorted(ours - allowed)

@@ -1516,6 +1516,11 @@ class MBPO(RunDirMixin, SAC):
             "replay_buffer": buffer,
         }
         archive.writestr(_RESUME_ENTRY, json.dumps(state))
+        # object arrays (HER's infos: dicts) are pickled, as SB3 pickles its buffers; the
+        # rest loads with allow_pickle=False
+        objects = {k: arrays.pop(k) for k in list(arrays) if arrays[k].dtype == object}
+        if objects:
+            archive.writestr(_RESUME_OBJECTS_ENTRY, pickle.dumps(objects))
         npz = io.BytesIO()
         np.savez(npz, **arrays)
         archive.writestr(_RESUME_ARRAYS_ENTRY, npz.getvalue())
@@ -1531,6 +1536,8 @@ class MBPO(RunDirMixin, SAC):
             state = json.loads(archive.read(_RESUME_ENTRY).decode())
             with np.load(io.BytesIO(archive.read(_RESUME_ARRAYS_ENTRY)), allow_pickle=False) as z:
                 arrays = {k: z[k] for k in z.files}
+            if _RESUME_OBJECTS_ENTRY in archive.namelist():  # trusted, as SB3's data entry
+                arrays.update(pickle.loads(archive.read(_RESUME_OBJECTS_ENTRY)))
             pool = th.load(
                 io.BytesIO(archive.read(_RESUME_POOL_ENTRY)), map_location="cpu", weights_only=True
             )
@@ -2132,6 +2139,7 @@ def _read_zip_dynamics(path: pathlib.Path) -> dict[str, Any]:
 _RESUME_ENTRY = "resume_state.json"
 _RESUME_ARRAYS_ENTRY = "resume_arrays.npz"
 _RESUME_POOL_ENTRY = "resume_model_pool.pt"  # not .pth: SB3's loader reads those as params
+_RESUME_OBJECTS_ENTRY = "resume_objects.pkl"
 
 
 def _py(value: Any) -> Any:

@@ -1938,7 +1938,7 @@ def _cli_resume(args: argparse.Namespace, run_dir: pathlib.Path) -> MBPO:
     if args.algo is not None:
         raise SystemExit("mbrl train mbpo: --resume continues the saved run; drop --algo.")
     agent = MBPO.load(run_dir, device=args.device or "cpu")
-    if args.progress is not None:
+    if getattr(args, "progress", None) is not None:
         agent._config_dict = agent.config.replace(progress=args.progress).to_dict()
     return _sb3_logs(agent, run_dir, args.verbose)
 

@@ -68,8 +68,9 @@ class TestConfig:
         args = p.parse_args(["--width", "9", "--sizes", "1", "2", "--no-progress",
                              "--mode", "b", "--cap", "none"])
         assert _Cfg.overrides_from_args(args) == {
-            "width": 9, "sizes": [1, 2], "progress": False, "mode": "b",
+            "width": 9, "sizes": [1, 2], "progress": False, "mode": "b", "cap": None,
         }
+        assert _Cfg.overrides_from_args(p.parse_args([])) == {}
         cfg = _Cfg().replace(**_Cfg.overrides_from_args(args))
         assert cfg.inner.sizes == (1, 2) and cfg.progress is False
         with pytest.raises(SystemExit):

@@ -255,9 +255,9 @@ class Config:
     ) -> None:
         """Add one flag per leaf field (``cli=True``) to ``parser``, grouped by sub-config.
 
-        Every flag defaults to ``None`` (argparse's "not given"), so
-        :meth:`overrides_from_args` returns only what the user set; the help text shows the
-        config default.
+        A flag left out is absent from the parsed namespace (``argparse.SUPPRESS``), so
+        :meth:`overrides_from_args` returns only what the user set, an explicit ``none`` for
+        an ``X | None`` field included; the help text shows the config default.
         """
         cls._add(parser, parser, skip=set(skip), group_title=None)
 
@@ -276,7 +276,11 @@ class Config:
                 continue
             flag = f.metadata.get("flag") or "--" + f.name.replace("_", "-")
             help_text = f"{f.metadata.get('help', '')} (default: {getattr(defaults, f.name)!r})"
-            kw: dict[str, Any] = {"dest": f.name, "default": None, "help": help_text}
+            # SUPPRESS: a flag left out is absent from the namespace, so "--cap none" (an
+            # explicit None, e.g. to undo a preset's value) differs from "not given"
+            kw: dict[str, Any] = {
+                "dest": f.name, "default": argparse.SUPPRESS, "help": help_text,
+            }
             origin = typing.get_origin(inner)
             if inner is bool:
                 kw["action"] = argparse.BooleanOptionalAction
@@ -299,7 +303,7 @@ class Config:
     def overrides_from_args(cls, args: argparse.Namespace) -> dict[str, Any]:
         """The flat overrides the user set on the command line (flags left out are absent)."""
         names = set(cls.leaf_paths())
-        return {k: v for k, v in vars(args).items() if k in names and v is not None}
+        return {k: v for k, v in vars(args).items() if k in names}
 
 
 def _nullable(tp: type) -> Any:

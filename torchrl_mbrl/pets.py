@@ -734,7 +734,7 @@ def cli_main(argv: Sequence[str] | None = None) -> int:
 
     def resume(args: Any, run_dir: Path) -> PETS:
         given = {k: getattr(args, k) for k in ("episodes", "progress")
-                 if getattr(args, k) is not None}
+                 if getattr(args, k, None) is not None}
         return PETS.load(run_dir, device=args.device, **given)
 
     return train_cli(

@@ -802,7 +802,7 @@ def cli_main(argv: Sequence[str] | None = None) -> int:
 
     def resume(args: argparse.Namespace, run_dir: Path) -> PILCO:
         # train_cli allows only the budget and --progress/--no-progress with --resume
-        extra = {} if args.progress is None else {"progress": args.progress}
+        extra = {} if getattr(args, "progress", None) is None else {"progress": args.progress}
         return PILCO.load(run_dir, device=args.device, **extra)
 
     return train_cli(

@@ -9,6 +9,7 @@ import json
 import math
 import os
 import time
+import warnings
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, ClassVar
@@ -250,6 +251,14 @@ class RunDirMixin:
         row = {k: _jsonable(v) for k, v in row.items()}
         self.history.append(row)
         return row
+
+    @property
+    def rows(self) -> list[dict[str, Any]]:
+        """Deprecated alias of :attr:`history` (removed in the next release)."""
+        name = type(self).__name__
+        warnings.warn(f"{name}.rows is deprecated; use {name}.history.", DeprecationWarning,
+                      stacklevel=2)
+        return self.history
 
     @property
     def budget_done(self) -> int:

@@ -349,13 +349,6 @@ class PETS(RunDirMixin):
         """Planned episodes run so far (what ``learn(n)`` and ``episodes`` count)."""
         return self._planned_episodes
 
-    @property
-    def rows(self) -> list[dict[str, Any]]:
-        """Deprecated alias of :attr:`history`."""
-        warnings.warn("PETS.rows is deprecated; use PETS.history.", DeprecationWarning,
-                      stacklevel=2)
-        return self.history
-
     def _env_time_limit(self) -> int | None:
         inner = getattr(self.env, "_env", None)
         while inner is not None:

@@ -28,7 +28,6 @@ import dataclasses
 import math
 import os
 import time
-import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, ClassVar, Literal
@@ -278,13 +277,6 @@ class PILCO(RunDirMixin):
     def budget_done(self) -> int:
         """PILCO trials run so far (the random rollouts of trial 0 not counted)."""
         return self.trial
-
-    @property
-    def rows(self) -> list[dict[str, Any]]:
-        """Deprecated alias of :attr:`history` (removed in the next release)."""
-        warnings.warn("PILCO.rows is deprecated; use PILCO.history", DeprecationWarning,
-                      stacklevel=2)
-        return self.history
 
     @property
     def succeeded(self) -> bool:

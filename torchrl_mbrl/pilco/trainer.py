@@ -88,9 +88,12 @@ class PILCOConfig(Config):
 
     algo: ClassVar[str] = "pilco"
     presets: ClassVar[dict[str, dict[str, Any]]] = {
-        # examples/benchmarks/results/pilco_swingup.md: with 50 L-BFGS iterations per trial
-        # (<= 62 evaluations of J), 3 of 3 seeds solved the swing-up by trial 3-5.
-        "mbrl/CartPoleSwingUp-v0": {"opt_iters": 50},
+        # examples/benchmarks/results/pilco_swingup.md, on the spawn_seeds streams
+        # (2026-12-15): 50 L-BFGS iterations per trial (<= 62 evaluations of J) and two random
+        # rollouts solved the swing-up at trials 5 / 6 / 5 on seeds 0 / 1 / 2; with one random
+        # rollout, seed 0 failed within 10 trials (its rollout barely moved the pole) and
+        # seeds 1 / 2 needed 7 / 6 trials.
+        "mbrl/CartPoleSwingUp-v0": {"opt_iters": 50, "num_random_rollouts": 2},
         # Same file: 30 iterations per trial solved the Pendulum swing-up by trial 4-5
         # in 3 of 3 seeds (returns -357 to -347 at the first success; random: -695).
         "Pendulum-v1": {"opt_iters": 30},

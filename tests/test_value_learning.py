@@ -129,6 +129,100 @@ class TestSAC:
                                    torch.tensor([[-1.0], [0.0], [1.0]]))
 
 
+class TestModelBranches:
+    def test_branches_step_the_dynamics_and_cut_nonfinite_rows(self):
+        # the chain under dynamics x' = x + 1, except that x = 2 steps to NaN
+        cfg = ValueConfig(terminal_value="sac", value_branches=3, value_branch_length=3,
+                          value_hidden_sizes=(8,), value_utd=0)
+        v = SACValueLearner(chain_task(5), -ONE, ONE, cfg, seed=0)
+
+        def dynamics(obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+            assert obs.shape[-1] == 1 and action.shape == obs.shape
+            assert bool((action.abs() <= 1).all())  # env units, here [-1, 1]
+            return torch.where(obs == 2, torch.nan, obs + 1)
+
+        v.set_dynamics(dynamics)
+        v.add(torch.tensor([[0.0], [3.0]]), torch.zeros(2, 1), torch.tensor([[1.0], [4.0]]))
+        assert v.owed_branches == 6
+        v.update(1)
+        assert v.owed_branches == 0
+        n = v._pool_size
+        pool = {k: t[:n] for k, t in v._pool.items()}
+        from_zero = int((pool["obs"] == 0).sum())  # branches started at 0 (the rest at 3)
+        # from 0: 0 -> 1 -> 2, then cut; from 3: 3 -> 4 -> 5, terminated
+        assert n == 12 and 0 < from_zero < 6
+        torch.testing.assert_close(pool["next_obs"], pool["obs"] + 1)
+        assert not bool((pool["obs"] == 2).any()) and not bool((pool["obs"] == 5).any())
+        torch.testing.assert_close(pool["terminated"], (pool["next_obs"][:, 0] >= 5).float())
+        torch.testing.assert_close(pool["reward"], torch.ones(n))
+        stats = v.pop_stats()
+        assert stats["value/branch_nonfinite_cut"] == from_zero
+        assert stats["value/branch_rows"] == 12 and stats["value/model_pool"] == 12
+
+    def test_pool_keeps_the_newest_rows_and_batches_mix(self):
+        cfg = ValueConfig(terminal_value="sac", value_branches=4, value_branch_capacity=6,
+                          value_real_ratio=0.25, value_batch_size=16, value_hidden_sizes=(8,),
+                          value_utd=0)
+        v = SACValueLearner(chain_task(100), -ONE, ONE, cfg, seed=0)
+        v.set_dynamics(lambda obs, action: obs + 100.0)  # model rows have next_obs >= 100
+        v.add(torch.zeros(2, 1), torch.zeros(2, 1), torch.ones(2, 1))
+        v.update(1)  # 8 branches owed, only the 6 the pool can hold are rolled out
+        assert v._pool_size == 6 and v._pool_pos == 0 and v.owed_branches == 0
+        v.add(torch.zeros(1, 1), torch.zeros(1, 1), torch.ones(1, 1))
+        v.update(1)  # 4 more overwrite the oldest 4
+        assert v._pool_size == 6 and v._pool_pos == 4
+        batch = v._batch()
+        assert batch["obs"].shape == (16, 1)
+        assert bool((batch["next_obs"][:4] == 1).all())  # 25 % real rows first
+        assert bool((batch["next_obs"][4:] == 100).all())
+
+    def test_branches_let_the_actor_find_what_the_real_data_never_tried(self):
+        # the one-step bandit, with real actions only in [-1, -0.6]: the critic cannot see the
+        # maximum at 0.5 from them; model branches (the task's reward at the actor's actions)
+        # show it
+        task = Task(env_id="bandit", obs_dim=1, action_dim=1,
+                    reward_fn=lambda o, a, n: -(a[..., 0] - 0.5) ** 2,
+                    termination_fn=lambda o, a, n: torch.ones(o.shape[:-1], dtype=torch.bool))
+        gen = torch.Generator().manual_seed(0)
+        a = -1 + 0.4 * torch.rand(400, 1, generator=gen)
+        untried = torch.tensor([[0.0], [0.5], [1.0]])  # Q = -0.25, 0, -0.25
+        error, found = {}, {}
+        for branches in (0, 5):
+            cfg = ValueConfig(terminal_value="sac", value_hidden_sizes=(32, 32), value_lr=1e-2,
+                              value_batch_size=64, value_utd=1, value_branches=branches)
+            v = SACValueLearner(task, -ONE, ONE, cfg, seed=0)
+            v.set_dynamics(lambda obs, action: torch.zeros_like(obs))
+            v.add(torch.zeros(400, 1), a, torch.zeros(400, 1))
+            v.update()
+            with torch.no_grad():
+                q = v._q(v.critics, torch.zeros(3, 1), untried).min(-1).values
+                found[branches] = float(torch.tanh(v._dist(torch.zeros(1, 1))[0][0, 0]))
+            error[branches] = float((q - torch.tensor([-0.25, 0.0, -0.25])).abs().max())
+        assert error[5] < 0.05 and abs(found[5] - 0.5) < 0.15
+        assert error[0] > 0.1  # from the real actions alone the critic misses it
+
+    def test_td_refuses_branches(self):
+        with pytest.raises(ValueError, match="value_branches needs terminal_value='sac'"):
+            ValueConfig(terminal_value="td", value_branches=10)
+
+    def test_pets_branches_are_seeded_logged_and_resumed(self, tmp_path):
+        cfg = dict(TINY, terminal_value="sac", max_episode_steps=8, value_branches=20,
+                   value_branch_length=2)
+        whole = PETS("Pendulum-v1", seed=3, **cfg).learn(3)
+        again = PETS("Pendulum-v1", seed=3, **cfg).learn(3)
+        planned = [r for r in whole.history if not r["random"]]
+        assert all(r["value/branch_rows"] > 0 for r in planned)
+        assert planned[-1]["value/model_pool"] == whole.value._pool_size > 0
+        assert [r["return"] for r in again.history] == [r["return"] for r in whole.history]
+        part = PETS("Pendulum-v1", seed=3, out_dir=tmp_path / "run", **cfg).learn(2)
+        del part
+        resumed = PETS.load(tmp_path / "run").learn(1)
+        assert [r["return"] for r in resumed.history] == [r["return"] for r in whole.history]
+        for k, w in _weights(whole).items():
+            torch.testing.assert_close(w, _weights(resumed)[k], rtol=0, atol=0)
+        torch.testing.assert_close(resumed.value._pool["obs"], whole.value._pool["obs"])
+
+
 def test_config_refuses_bad_settings():
     with pytest.raises(ValueError, match="terminal_value"):
         ValueConfig(terminal_value="mc")

@@ -384,6 +384,8 @@ class PETS(RunDirMixin):
                 f"PETS got both value_function= and terminal_value={cfg.value.terminal_value!r} "
                 "(a learned value); pass one of them."
             )
+        if self.value is not None and cfg.value.value_branches:
+            self.value.set_dynamics(self._value_dynamics)
         terminal = self.value if self.value is not None else value_function
         if terminal is not None:
             planner_kwargs.update(terminal_value=terminal, discount=cfg.value.value_discount)
@@ -409,6 +411,17 @@ class PETS(RunDirMixin):
         self._wall_start = time.perf_counter()
         self.last_fit: dict[str, Any] = {}
         self._open_run_dir(out_dir, cfg.to_dict(), title=f"PETS on {self.env_id}")
+
+    def _value_dynamics(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """The learned value's model branches: next observations `[N, o]` of ``obs [N, o]``
+        under env-unit ``action [N, a]``, one elite member per row (TS1), drawn from the value's
+        own generator; non-finite rows are returned (the learner cuts them)."""
+        if not self.fitted:
+            raise RuntimeError("the value's model branches need a fitted model.")
+        assert self.value is not None
+        nxt, _, _ = self.model.sample(obs, action, propagation="ts1",
+                                      generator=self.value.generator, allow_nonfinite=True)
+        return nxt
 
     # -- configuration ------------------------------------------------------------------------
     @property

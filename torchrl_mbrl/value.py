@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from typing import Any, ClassVar, Literal
 
 import torch
@@ -88,6 +89,19 @@ class ValueConfig(Config):
         0.05, help="Polyak rate of the value's target networks (faster than SAC's usual "
                    "0.005: a value learned within a few episodes must bootstrap quickly)",
     )
+    value_branches: int = option(
+        0, help="sac only: model branches per stored real transition, started from real "
+                "states with the actor's actions under the PETS ensemble (as MBPO does; 0: "
+                "learn from the real transitions only)",
+    )
+    value_branch_length: int = option(1, help="steps of each model branch")
+    value_real_ratio: float = option(
+        0.05, help="share of each value batch drawn from the real transitions when "
+                   "value_branches > 0 (the rest from the model branches; MBPO's 0.05)",
+    )
+    value_branch_capacity: int = option(
+        100_000, help="model transitions kept for the value (the newest; older ones drop out)"
+    )
 
     def __post_init__(self) -> None:
         if self.terminal_value not in ("none", "sac", "td"):
@@ -105,6 +119,18 @@ class ValueConfig(Config):
             raise ValueError(f"value_lambda must be in [0, 1], got {self.value_lambda}.")
         if not (0.0 < self.value_tau <= 1.0):
             raise ValueError(f"value_tau must be in (0, 1], got {self.value_tau}.")
+        if self.value_branches < 0 or self.value_branch_length < 1:
+            raise ValueError("value_branches must be >= 0 and value_branch_length >= 1.")
+        if self.value_branches and self.terminal_value == "td":
+            raise ValueError(
+                "value_branches needs terminal_value='sac': model branches are rolled out with "
+                "the actor's actions, and the TD learner has no actor (it learns the value of "
+                "the data's own behaviour)."
+            )
+        if not (0.0 < self.value_real_ratio <= 1.0):
+            raise ValueError(f"value_real_ratio must be in (0, 1], got {self.value_real_ratio}.")
+        if self.value_branch_capacity < 1:
+            raise ValueError("value_branch_capacity must be >= 1.")
 
     @property
     def enabled(self) -> bool:
@@ -139,6 +165,14 @@ class ValueLearner(nn.Module):
     uniformly (with replacement) from all transitions so far. Calling the learner maps
     observations ``[*, o]`` to values ``[*]`` (no gradient), the planner's
     ``terminal_value``.
+
+    With ``value_branches > 0`` (SAC only) each stored transition also owes that many model
+    branches: before its gradient steps :meth:`update` starts them from real states drawn
+    uniformly from the replay, steps them ``value_branch_length`` times with the actor's
+    sampled actions through the dynamics :meth:`set_dynamics` gave (the PETS ensemble), scores
+    them with the task's reward and termination, and keeps the newest
+    ``value_branch_capacity`` model transitions; each batch then takes ``value_real_ratio`` of
+    its rows from the real replay and the rest from the model's (as MBPO does).
 
     Args:
         task (Task): the reward and termination the value is learned under.
@@ -185,6 +219,13 @@ class ValueLearner(nn.Module):
         self.num_updates = 0
         self._stats: dict[str, float] = {}
         self._stat_count = 0
+        self.dynamics: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None
+        self.owed_branches = 0
+        self._pool: dict[str, torch.Tensor] = {}
+        self._pool_size = 0
+        self._pool_pos = 0
+        self._branch_rows = 0
+        self._branch_cut = 0
 
     # -- replay -------------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -194,28 +235,40 @@ class ValueLearner(nn.Module):
         """Env-unit actions `[*, a]` to ``[-1, 1]`` (what the networks see)."""
         return 2.0 * (action - self.action_low) / (self.action_high - self.action_low) - 1.0
 
-    def add(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor, *,
-            owe: bool = True) -> None:
-        """Store real transitions ``obs [n, o]`` (or ``[o]``), ``action [n, a]``, ``next_obs
-        [n, o]``; with ``owe`` each adds ``value_utd`` gradient steps to :attr:`owed_updates`
-        (``owe=False`` rebuilds the replay of a loaded run)."""
-        obs = obs.reshape(-1, self.obs_dim).to(self.device, torch.float32)
-        action = action.reshape(-1, self.action_dim).to(self.device, torch.float32)
-        next_obs = next_obs.reshape(-1, self.obs_dim).to(self.device, torch.float32)
+    def unscale_action(self, action: torch.Tensor) -> torch.Tensor:
+        """``[-1, 1]`` actions `[*, a]` to env units (what the dynamics and the task see)."""
+        return self.action_low + 0.5 * (action + 1.0) * (self.action_high - self.action_low)
+
+    @torch.no_grad()
+    def _rows(self, obs: torch.Tensor, action: torch.Tensor,
+              next_obs: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Replay rows of transitions `[n, *]` with env-unit ``action``: the task's reward and
+        termination, the action scaled to ``[-1, 1]``."""
         n = obs.shape[0]
-        with torch.no_grad():
-            reward = torch.as_tensor(self.task.reward_fn(obs, action, next_obs)).reshape(n)
-            if self.task.termination_fn is None:
-                terminated = torch.zeros(n, dtype=torch.bool, device=self.device)
-            else:
-                terminated = torch.as_tensor(
-                    self.task.termination_fn(obs, action, next_obs)
-                ).reshape(n).bool()
-        rows = {
+        reward = torch.as_tensor(self.task.reward_fn(obs, action, next_obs)).reshape(n)
+        if self.task.termination_fn is None:
+            terminated = torch.zeros(n, dtype=torch.bool, device=self.device)
+        else:
+            terminated = torch.as_tensor(
+                self.task.termination_fn(obs, action, next_obs)
+            ).reshape(n).bool()
+        return {
             "obs": obs, "action": self.scale_action(action), "next_obs": next_obs,
             "reward": reward.to(self.device, torch.float32),
             "terminated": terminated.to(self.device, torch.float32),
         }
+
+    def add(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor, *,
+            owe: bool = True) -> None:
+        """Store real transitions ``obs [n, o]`` (or ``[o]``), ``action [n, a]``, ``next_obs
+        [n, o]``; with ``owe`` each adds ``value_utd`` gradient steps to :attr:`owed_updates`
+        and ``value_branches`` model branches to :attr:`owed_branches` (``owe=False`` rebuilds
+        the replay of a loaded run)."""
+        obs = obs.reshape(-1, self.obs_dim).to(self.device, torch.float32)
+        action = action.reshape(-1, self.action_dim).to(self.device, torch.float32)
+        next_obs = next_obs.reshape(-1, self.obs_dim).to(self.device, torch.float32)
+        n = obs.shape[0]
+        rows = self._rows(obs, action, next_obs)
         need = self._size + n
         if not self._data or need > self._data["obs"].shape[0]:
             capacity = max(1024, 2 ** math.ceil(math.log2(need)))
@@ -232,13 +285,74 @@ class ValueLearner(nn.Module):
         self._size = need
         if owe:
             self.owed_updates += self.config.value_utd * n
+            self.owed_branches += self.config.value_branches * n
+
+    # -- model branches -----------------------------------------------------------------------
+    def set_dynamics(
+        self, dynamics: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None
+    ) -> None:
+        """The model the branches step through: ``dynamics(obs [N, o], action [N, a]) ->
+        next_obs [N, o]`` (env-unit actions; rows may be non-finite, they are cut). PETS gives
+        its ensemble, one elite member drawn per row from this learner's generator."""
+        self.dynamics = dynamics
+
+    def _branch_action(self, obs: torch.Tensor) -> torch.Tensor:
+        """The behaviour of the model branches: actions in ``[-1, 1]`` `[N, a]`."""
+        raise NotImplementedError(f"the {self.kind!r} learner has no actor to branch with.")
+
+    def _push_pool(self, rows: dict[str, torch.Tensor]) -> None:
+        cap = self.config.value_branch_capacity
+        if not self._pool:
+            self._pool = {k: torch.zeros((cap, *v.shape[1:]), dtype=v.dtype, device=self.device)
+                          for k, v in rows.items()}
+        n = next(iter(rows.values())).shape[0]
+        if n > cap:
+            rows, n = {k: v[-cap:] for k, v in rows.items()}, cap
+        idx = (self._pool_pos + torch.arange(n, device=self.device)) % cap
+        for k, v in rows.items():
+            self._pool[k][idx] = v
+        self._pool_pos = (self._pool_pos + n) % cap
+        self._pool_size = min(cap, self._pool_size + n)
+
+    @torch.no_grad()
+    def _grow_branches(self) -> None:
+        """Roll out the owed model branches into the model pool (needs :meth:`set_dynamics`)."""
+        if not self.owed_branches or self.dynamics is None or self._size == 0:
+            return
+        length = self.config.value_branch_length
+        # more than the pool holds would be dropped straight away
+        n = min(self.owed_branches, -(-self.config.value_branch_capacity // length))
+        self.owed_branches = 0
+        idx = torch.randint(self._size, (n,), generator=self.generator, device=self.device)
+        obs = self._data["obs"][idx]
+        for _ in range(length):
+            action = self.unscale_action(self._branch_action(obs))
+            nxt = self.dynamics(obs, action).reshape(-1, self.obs_dim).to(self.device)
+            ok = torch.isfinite(nxt).all(-1)
+            self._branch_cut += int((~ok).sum())
+            if not bool(ok.all()):
+                obs, action, nxt = obs[ok], action[ok], nxt[ok]
+            if obs.shape[0] == 0:
+                break
+            rows = self._rows(obs, action, nxt)
+            self._push_pool(rows)
+            self._branch_rows += obs.shape[0]
+            obs = nxt[rows["terminated"] == 0]
+            if obs.shape[0] == 0:
+                break
 
     def _batch(self) -> dict[str, torch.Tensor]:
-        idx = torch.randint(
-            self._size, (self.config.value_batch_size,), generator=self.generator,
-            device=self.device,
+        size = self.config.value_batch_size
+        n_real = size if self._pool_size == 0 else max(
+            1, round(size * self.config.value_real_ratio)
         )
-        return {k: v[idx] for k, v in self._data.items()}
+        idx = torch.randint(self._size, (n_real,), generator=self.generator, device=self.device)
+        batch = {k: v[idx] for k, v in self._data.items()}
+        if n_real < size:
+            pidx = torch.randint(self._pool_size, (size - n_real,), generator=self.generator,
+                                 device=self.device)
+            batch = {k: torch.cat([batch[k], self._pool[k][pidx]]) for k in self._pool}
+        return batch
 
     # -- training -----------------------------------------------------------------------------
     def update(self, num_steps: int | None = None) -> int:
@@ -248,6 +362,7 @@ class ValueLearner(nn.Module):
         if self._size == 0 or steps <= 0:
             return 0
         self.train()
+        self._grow_branches()
         self._prepare_update()
         for _ in range(steps):
             stats = self._gradient_step(self._batch())
@@ -272,7 +387,12 @@ class ValueLearner(nn.Module):
         if self._stat_count:
             out = {f"value/{k}": v / self._stat_count for k, v in self._stats.items()}
             out["value/updates"] = float(self.num_updates)
+            if self.config.value_branches:
+                out["value/branch_rows"] = float(self._branch_rows)
+                out["value/branch_nonfinite_cut"] = float(self._branch_cut)
+                out["value/model_pool"] = float(self._pool_size)
         self._stats, self._stat_count = {}, 0
+        self._branch_rows = self._branch_cut = 0
         return out
 
     # -- the value ----------------------------------------------------------------------------
@@ -292,9 +412,13 @@ class ValueLearner(nn.Module):
         raise NotImplementedError
 
     def checkpoint_state(self) -> dict[str, Any]:
-        """Weights, target networks, optimiser states, the generator and the counters (not
-        the replay: a loaded run rebuilds it from its own data with ``add(..., owe=False)``)."""
+        """Weights, target networks, optimiser states, the generator, the counters and the
+        model branches' pool (not the real replay: a loaded run rebuilds it from its own data
+        with ``add(..., owe=False)``)."""
         return {
+            "owed_branches": self.owed_branches,
+            "pool": {k: v[: self._pool_size].cpu() for k, v in self._pool.items()},
+            "pool_pos": self._pool_pos,
             "kind": self.kind,
             "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
             "optimizers": {k: o.state_dict() for k, o in self._optimizers().items()},
@@ -317,6 +441,12 @@ class ValueLearner(nn.Module):
             self.generator.set_state(state["generator"])
         self.owed_updates = int(state["owed_updates"])
         self.num_updates = int(state["num_updates"])
+        self.owed_branches = int(state.get("owed_branches", 0))
+        self._pool, self._pool_size, self._pool_pos = {}, 0, 0
+        pool = state.get("pool") or {}
+        if pool and next(iter(pool.values())).shape[0]:
+            self._push_pool({k: v.to(self.device) for k, v in pool.items()})
+            self._pool_pos = int(state["pool_pos"])
 
 
 class SACValueLearner(ValueLearner):
@@ -378,6 +508,9 @@ class SACValueLearner(ValueLearner):
         log_det = 2.0 * (math.log(2.0) - pre - nn.functional.softplus(-2.0 * pre))
         log_prob = log_prob - log_det.sum(-1)
         return action, log_prob
+
+    def _branch_action(self, obs: torch.Tensor) -> torch.Tensor:
+        return self._sample(obs)[0]
 
     def _q(self, critics: nn.ModuleList, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         x = torch.cat([obs, action], dim=-1)

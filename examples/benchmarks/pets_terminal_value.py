@@ -4,8 +4,12 @@ One trial per env x value setting x seed, every trial at the env's PETS preset; 
 settings are ``none`` (baseline PETS: undiscounted returns, no value), ``td`` (a state value
 fitted by TD(lambda) on the loop's real transitions) and ``sac`` (a soft actor-critic's
 ``min_i Q_i(s, mu(s))``), both learned while PETS collects (:mod:`torchrl_mbrl.value`) with
-the settings below. ``--sac-baseline`` adds SB3 SAC at the same env steps (MBPO's SAC
-baseline, ``model_based=False``) for the envs given with ``--sac-steps``.
+the settings below, and ``sac_branches`` (the SAC value trained mostly on model branches from
+real states, MBPO's InvertedPendulum setting: 400 one-step branches per real step, 5 % real
+rows per batch). ``--value-set KEY=JSON`` overrides a value setting of every learned value,
+``--pets-set KEY=JSON`` a PETS setting of every PETS trial (e.g. ``planning_horizon=5``, on
+both sides). ``--sac-baseline`` adds SB3 SAC at the same env steps (MBPO's SAC baseline,
+``model_based=False``) for the envs given with ``--sac-steps``.
 
 Targets: InvertedPendulum-v5 return 1000 within 5 planned episodes; swing-up success within
 10; Pendulum-v1 mean return >= -200 over planned episodes 6-10.
@@ -19,6 +23,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import json
 import runpy
 from pathlib import Path
 from typing import Any
@@ -30,6 +35,9 @@ from torchrl_mbrl.sweep.bench import add_sweep_arguments, run_benchmark
 TARGETS = runpy.run_path(str(Path(__file__).with_name("pets_returns.py")))["TARGETS"]
 #: the learned values' settings (ValueConfig's defaults; listed so the record names them)
 VALUE = dict(value_discount=0.99, value_tau=0.05, value_utd=10, value_hidden_sizes=(64, 64))
+#: the model branches of ``sac_branches`` (MBPO's InvertedPendulum preset: 100,000 branches
+#: every 250 steps, length 1, real ratio 0.05)
+BRANCHES = dict(value_branches=400, value_branch_length=1, value_real_ratio=0.05)
 
 
 def trials(args: argparse.Namespace) -> list[TrialSpec]:
@@ -37,12 +45,17 @@ def trials(args: argparse.Namespace) -> list[TrialSpec]:
     for env_id in args.envs:
         for seed in args.seeds:  # seed-major: a run cut short has both sides of each seed
             for value in args.values:
-                overrides: dict[str, Any] = {} if value == "none" else dict(
-                    VALUE, terminal_value=value)
+                overrides: dict[str, Any] = dict(args.pets_set)
+                if value != "none":
+                    overrides.update(VALUE, terminal_value=value.split("_")[0],
+                                     **(BRANCHES if value == "sac_branches" else {}),
+                                     **args.value_set)
                 if args.episodes:
                     overrides["episodes"] = args.episodes
-                out.append(TrialSpec.make("pets", env_id, seed, overrides,
-                                          "baseline" if value == "none" else f"value_{value}",
+                setting = "baseline" if value == "none" else f"value_{value}" + "".join(
+                    f"-{k}={v}" for k, v in sorted(args.value_set.items()))
+                setting += "".join(f"-{k}={v}" for k, v in sorted(args.pets_set.items()))
+                out.append(TrialSpec.make("pets", env_id, seed, overrides, setting,
                                           TARGETS.get(env_id)))
             for env_steps in ([args.sac_steps.get(env_id)] if args.sac_baseline else []):
                 if env_steps:
@@ -56,12 +69,23 @@ def _steps(text: str) -> tuple[str, int]:
     return env_id, int(steps)
 
 
+def _setting(text: str) -> tuple[str, Any]:
+    key, _, value = text.partition("=")
+    return key, json.loads(value)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--envs", nargs="+", default=["InvertedPendulum-v5"])
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--values", nargs="+", default=["none", "td"],
-                   choices=["none", "td", "sac"])
+                   choices=["none", "td", "sac", "sac_branches"])
+    p.add_argument("--value-set", type=_setting, nargs="*", default=[],
+                   help="KEY=JSON overrides of the learned values' settings, e.g. "
+                        "value_tau=0.005 value_branch_length=5")
+    p.add_argument("--pets-set", type=_setting, nargs="*", default=[],
+                   help="KEY=JSON overrides of every PETS trial, baseline included, e.g. "
+                        "planning_horizon=5")
     p.add_argument("--episodes", type=int, default=None,
                    help="planned episodes (default: the preset's)")
     p.add_argument("--sac-baseline", action="store_true")
@@ -70,6 +94,10 @@ def main() -> None:
     add_sweep_arguments(p, "runs/bench_pets_terminal_value")
     args = p.parse_args()
     args.sac_steps = dict(args.sac_steps)
+    args.value_set = dict(args.value_set)
+    if any(not k.startswith("value_") for k in args.value_set):
+        p.error("--value-set takes value_* settings (use --pets-set for the others)")
+    args.pets_set = dict(args.pets_set)
     run_benchmark(Suite("pets-terminal-value", "PETS with and without a learned terminal "
                         "value (an extension), same seeds", tuple(trials(args))), args)
 

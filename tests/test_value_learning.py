@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import pytest
 import torch
 
@@ -221,6 +223,22 @@ class TestModelBranches:
         for k, w in _weights(whole).items():
             torch.testing.assert_close(w, _weights(resumed)[k], rtol=0, atol=0)
         torch.testing.assert_close(resumed.value._pool["obs"], whole.value._pool["obs"])
+
+
+def test_a_diverging_value_warns():
+    # rewards of the chain are 1, so at gamma 0.9 no discounted return exceeds 10
+    v = TDValueLearner(chain_task(), -ONE, ONE, ValueConfig(terminal_value="td",
+                                                             value_discount=0.9))
+    v.add(*chain_data())
+    assert v.reward_scale == 1.0 and v.value_bound == pytest.approx(10.0)
+    v._stats, v._stat_count = {"v_mean": 50.0}, 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # within 10x the bound: no warning
+        stats = v.pop_stats()
+    assert stats["value/bound"] == pytest.approx(10.0) and stats["value/diverging"] == 0.0
+    v._stats, v._stat_count = {"v_mean": -101.0}, 1
+    with pytest.warns(RuntimeWarning, match="diverging: its mean on the last batches is -101"):
+        assert v.pop_stats()["value/diverging"] == 1.0
 
 
 def test_config_refuses_bad_settings():

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from collections.abc import Callable
 from typing import Any, ClassVar, Literal
 
@@ -226,6 +227,7 @@ class ValueLearner(nn.Module):
         self._pool_pos = 0
         self._branch_rows = 0
         self._branch_cut = 0
+        self.reward_scale = 0.0  # the largest |reward| stored (real and model rows)
 
     # -- replay -------------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -269,6 +271,7 @@ class ValueLearner(nn.Module):
         next_obs = next_obs.reshape(-1, self.obs_dim).to(self.device, torch.float32)
         n = obs.shape[0]
         rows = self._rows(obs, action, next_obs)
+        self._note_rewards(rows["reward"])
         need = self._size + n
         if not self._data or need > self._data["obs"].shape[0]:
             capacity = max(1024, 2 ** math.ceil(math.log2(need)))
@@ -300,7 +303,18 @@ class ValueLearner(nn.Module):
         """The behaviour of the model branches: actions in ``[-1, 1]`` `[N, a]`."""
         raise NotImplementedError(f"the {self.kind!r} learner has no actor to branch with.")
 
+    def _note_rewards(self, reward: torch.Tensor) -> None:
+        if reward.numel():
+            self.reward_scale = max(self.reward_scale, float(reward.abs().max()))
+
+    @property
+    def value_bound(self) -> float:
+        """``max |r| / (1 - gamma)`` over the rewards stored: no discounted return of them
+        is larger in magnitude."""
+        return self.reward_scale / (1.0 - self.gamma)
+
     def _push_pool(self, rows: dict[str, torch.Tensor]) -> None:
+        self._note_rewards(rows["reward"])
         cap = self.config.value_branch_capacity
         if not self._pool:
             self._pool = {k: torch.zeros((cap, *v.shape[1:]), dtype=v.dtype, device=self.device)
@@ -380,13 +394,35 @@ class ValueLearner(nn.Module):
     def _gradient_step(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
         raise NotImplementedError
 
+    #: a mean learned value beyond this multiple of :attr:`value_bound` warns
+    DIVERGENCE_FACTOR: ClassVar[float] = 10.0
+
     def pop_stats(self) -> dict[str, float]:
-        """The mean losses since the last call (``value/critic_loss``, ...) and the total
-        ``value/updates``; an empty dict when no step ran since."""
+        """The mean losses since the last call (``value/critic_loss``, ...), the total
+        ``value/updates``, ``value/bound`` (:attr:`value_bound`) and ``value/diverging``;
+        an empty dict when no step ran since.
+
+        Warns (``RuntimeWarning``) when the mean value on the batches (``q_mean`` or
+        ``v_mean``) exceeds ``DIVERGENCE_FACTOR`` times :attr:`value_bound`: the value has
+        diverged, and the planner's scores are then dominated by it."""
         out = {}
         if self._stat_count:
             out = {f"value/{k}": v / self._stat_count for k, v in self._stats.items()}
             out["value/updates"] = float(self.num_updates)
+            out["value/bound"] = self.value_bound
+            mean = out.get("value/q_mean", out.get("value/v_mean", 0.0))
+            diverging = abs(mean) > self.DIVERGENCE_FACTOR * self.value_bound
+            out["value/diverging"] = float(diverging)
+            if diverging:
+                warnings.warn(
+                    f"the learned terminal value is diverging: its mean on the last batches is "
+                    f"{mean:.4g}, more than {self.DIVERGENCE_FACTOR:g}x the largest discounted "
+                    f"return the stored rewards allow (|r| <= {self.reward_scale:.4g}, so |V| <= "
+                    f"{self.value_bound:.4g} at value_discount {self.gamma}); the planner's "
+                    "scores are then mostly this value. Lower value_utd or value_tau, or plan "
+                    "without it (terminal_value='none').",
+                    RuntimeWarning, stacklevel=2,
+                )
             if self.config.value_branches:
                 out["value/branch_rows"] = float(self._branch_rows)
                 out["value/branch_nonfinite_cut"] = float(self._branch_cut)

@@ -226,19 +226,24 @@ class TestModelBranches:
 
 
 def test_a_diverging_value_warns():
-    # rewards of the chain are 1, so at gamma 0.9 no discounted return exceeds 10
+    # rewards of the chain are 1, so at gamma 0.9 every discounted return is in [10, 10] (its
+    # values are 1 to 4.1, the lambda-returns of pieces); a mean beyond 10 +- 2 * 10 warns
     v = TDValueLearner(chain_task(), -ONE, ONE, ValueConfig(terminal_value="td",
                                                              value_discount=0.9))
+    assert v.value_range == (0.0, 0.0)
     v.add(*chain_data())
-    assert v.reward_scale == 1.0 and v.value_bound == pytest.approx(10.0)
-    v._stats, v._stat_count = {"v_mean": 50.0}, 1
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")  # within 10x the bound: no warning
-        stats = v.pop_stats()
-    assert stats["value/bound"] == pytest.approx(10.0) and stats["value/diverging"] == 0.0
-    v._stats, v._stat_count = {"v_mean": -101.0}, 1
-    with pytest.warns(RuntimeWarning, match="diverging: its mean on the last batches is -101"):
-        assert v.pop_stats()["value/diverging"] == 1.0
+    assert v.reward_range == (1.0, 1.0) and v.value_bound == pytest.approx(10.0)
+    for mean in (-9.0, 29.0):
+        v._stats, v._stat_count = {"v_mean": mean}, 1
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # inside the margin: no warning
+            stats = v.pop_stats()
+        assert stats["value/bound"] == pytest.approx(10.0) and stats["value/diverging"] == 0.0
+    for mean in (-11.0, 31.0):
+        v._stats, v._stat_count = {"v_mean": mean}, 1
+        with pytest.warns(RuntimeWarning, match=f"diverging: its mean on the last batches is "
+                                                f"{mean:g}"):
+            assert v.pop_stats()["value/diverging"] == 1.0
 
 
 def test_config_refuses_bad_settings():

@@ -227,7 +227,7 @@ class ValueLearner(nn.Module):
         self._pool_pos = 0
         self._branch_rows = 0
         self._branch_cut = 0
-        self.reward_scale = 0.0  # the largest |reward| stored (real and model rows)
+        self.reward_range = (math.inf, -math.inf)  # of the stored rewards (real and model)
 
     # -- replay -------------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -305,13 +305,23 @@ class ValueLearner(nn.Module):
 
     def _note_rewards(self, reward: torch.Tensor) -> None:
         if reward.numel():
-            self.reward_scale = max(self.reward_scale, float(reward.abs().max()))
+            lo, hi = self.reward_range
+            self.reward_range = (min(lo, float(reward.min())), max(hi, float(reward.max())))
+
+    @property
+    def value_range(self) -> tuple[float, float]:
+        """``(min r, max r) / (1 - gamma)`` over the rewards stored: every discounted return
+        of them lies in this range (``(0, 0)`` before any)."""
+        lo, hi = self.reward_range
+        if lo > hi:
+            return 0.0, 0.0
+        return lo / (1.0 - self.gamma), hi / (1.0 - self.gamma)
 
     @property
     def value_bound(self) -> float:
-        """``max |r| / (1 - gamma)`` over the rewards stored: no discounted return of them
-        is larger in magnitude."""
-        return self.reward_scale / (1.0 - self.gamma)
+        """``max |r| / (1 - gamma)``: no discounted return of the stored rewards is larger in
+        magnitude."""
+        return max(abs(v) for v in self.value_range)
 
     def _push_pool(self, rows: dict[str, torch.Tensor]) -> None:
         self._note_rewards(rows["reward"])
@@ -394,33 +404,34 @@ class ValueLearner(nn.Module):
     def _gradient_step(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
         raise NotImplementedError
 
-    #: a mean learned value beyond this multiple of :attr:`value_bound` warns
-    DIVERGENCE_FACTOR: ClassVar[float] = 10.0
-
     def pop_stats(self) -> dict[str, float]:
         """The mean losses since the last call (``value/critic_loss``, ...), the total
         ``value/updates``, ``value/bound`` (:attr:`value_bound`) and ``value/diverging``;
         an empty dict when no step ran since.
 
         Warns (``RuntimeWarning``) when the mean value on the batches (``q_mean`` or
-        ``v_mean``) exceeds ``DIVERGENCE_FACTOR`` times :attr:`value_bound`: the value has
-        diverged, and the planner's scores are then dominated by it."""
+        ``v_mean``) lies more than twice :attr:`value_bound` outside :attr:`value_range` (the
+        margin leaves room for a network that starts near 0, function approximation and SAC's
+        entropy bonus): the value has diverged, and the planner's scores are then dominated by
+        it."""
         out = {}
         if self._stat_count:
             out = {f"value/{k}": v / self._stat_count for k, v in self._stats.items()}
             out["value/updates"] = float(self.num_updates)
             out["value/bound"] = self.value_bound
             mean = out.get("value/q_mean", out.get("value/v_mean", 0.0))
-            diverging = abs(mean) > self.DIVERGENCE_FACTOR * self.value_bound
+            (lo, hi), margin = self.value_range, 2.0 * self.value_bound
+            diverging = not (lo - margin <= mean <= hi + margin)
             out["value/diverging"] = float(diverging)
             if diverging:
+                r_lo, r_hi = self.reward_range
                 warnings.warn(
                     f"the learned terminal value is diverging: its mean on the last batches is "
-                    f"{mean:.4g}, more than {self.DIVERGENCE_FACTOR:g}x the largest discounted "
-                    f"return the stored rewards allow (|r| <= {self.reward_scale:.4g}, so |V| <= "
-                    f"{self.value_bound:.4g} at value_discount {self.gamma}); the planner's "
-                    "scores are then mostly this value. Lower value_utd or value_tau, or plan "
-                    "without it (terminal_value='none').",
+                    f"{mean:.4g}, while the stored rewards (in [{r_lo:.4g}, {r_hi:.4g}]) give "
+                    f"discounted returns in [{lo:.4g}, {hi:.4g}] at value_discount {self.gamma} "
+                    f"(warned beyond a margin of {margin:.4g}); the planner's scores are then "
+                    "mostly this value. Lower value_utd or value_tau, or plan without it "
+                    "(terminal_value='none').",
                     RuntimeWarning, stacklevel=2,
                 )
             if self.config.value_branches:

@@ -121,6 +121,14 @@ class TestSpecs:
         with pytest.raises(TypeError, match="did you mean 'planning_horizon'"):
             expand_trials(["pets"], ["Pendulum-v1"], [0], grid={"planing_horizon": [3]})
 
+    def test_a_budget_shorter_than_one_epoch_is_refused(self):
+        # MBPO/SAC log one evaluation row per epoch: 500 steps of 1,000-step epochs end with
+        # no result (a sweep trial crashed on it), so the trial is refused when it is made
+        with pytest.raises(ValueError, match="steps=500 is less than one epoch"):
+            TrialSpec.make("sac", "Reacher-v5", 0, {"steps": 500})
+        spec = TrialSpec.make("sac", "Reacher-v5", 0, {"steps": 500, "epoch_length": 50})
+        assert spec.config().epoch_length == 50
+
     def test_shipped_suites_load_with_their_configs(self):
         assert {"smoke", "pets-paper", "mbpo-paper", "pilco-paper"} <= set(suite_names())
         for name in suite_names():
@@ -279,6 +287,15 @@ def test_benchmark_scripts_build_their_trials():
     cem, icem = ns["trials"](args)
     assert icem.config().planner.num_candidates < cem.config().planner.num_candidates
     assert cem.target.window == (6, 10)
+    ns = runpy.run_path(str(root / "pets_terminal_value.py"))
+    args = argparse.Namespace(envs=["Reacher-v5"], seeds=[0], values=["none", "sac_branches"],
+                              episodes=None, sac_baseline=True, sac_steps={"Reacher-v5": 500},
+                              sac_eval_every=50, value_set={}, pets_set={"planning_horizon": 5})
+    base, value, sac = ns["trials"](args)
+    assert base.config().value.terminal_value == "none"
+    assert value.config().value.value_branches == 400
+    assert base.config().planner.planning_horizon == value.config().planner.planning_horizon == 5
+    assert sac.config().epoch_length == 50 and not sac.config().model_based
 
 
 def test_fetch_reach_example_builds_its_sweep():

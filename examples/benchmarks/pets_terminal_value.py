@@ -59,7 +59,10 @@ def trials(args: argparse.Namespace) -> list[TrialSpec]:
                                           TARGETS.get(env_id)))
             for env_steps in ([args.sac_steps.get(env_id)] if args.sac_baseline else []):
                 if env_steps:
-                    out.append(TrialSpec.make("sac", env_id, seed, {"steps": env_steps},
+                    # evaluated every --sac-eval-every env steps (an MBPO epoch)
+                    every = min(args.sac_eval_every, env_steps)
+                    out.append(TrialSpec.make("sac", env_id, seed,
+                                              {"steps": env_steps, "epoch_length": every},
                                               f"sac_{env_steps}"))
     return out
 
@@ -91,6 +94,9 @@ def main() -> None:
     p.add_argument("--sac-baseline", action="store_true")
     p.add_argument("--sac-steps", type=_steps, nargs="*", default=[],
                    help="ENV=STEPS: SB3 SAC's env steps per env (e.g. Reacher-v5=500)")
+    p.add_argument("--sac-eval-every", type=int, default=50,
+                   help="env steps between the SAC baseline's evaluations (its epoch_length; "
+                        "default 50, one Reacher episode)")
     add_sweep_arguments(p, "runs/bench_pets_terminal_value")
     args = p.parse_args()
     args.sac_steps = dict(args.sac_steps)

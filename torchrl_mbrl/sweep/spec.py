@@ -193,8 +193,22 @@ class TrialSpec:
         return f"{self.algo}-{_safe(self.env)}{setting}-s{self.seed}"
 
     def config(self) -> Any:
-        """The trial's config object (validates the override names and values)."""
-        return _algo(self.algo).make_config(self.env, dict(self.overrides))
+        """The trial's config object (validates the override names and values).
+
+        Raises:
+            ValueError: an MBPO/SAC trial whose ``steps`` is shorter than one
+                ``epoch_length``: its trainer logs one evaluation row per epoch, so the trial
+                would end without a result.
+        """
+        config = _algo(self.algo).make_config(self.env, dict(self.overrides))
+        if self.algo in ("mbpo", "sac") and 0 < config.steps < config.epoch_length:
+            raise ValueError(
+                f"{self.algo} on {self.env}: steps={config.steps} is less than one epoch "
+                f"(epoch_length={config.epoch_length}), so the trial would log no evaluation "
+                "row and end without a result; set epoch_length <= steps (e.g. "
+                f"--grid epoch_length={config.steps})."
+            )
+        return config
 
     def to_dict(self) -> dict[str, Any]:
         return {

@@ -38,6 +38,8 @@ VALUE = dict(value_discount=0.99, value_tau=0.05, value_utd=10, value_hidden_siz
 #: the model branches of ``sac_branches`` (MBPO's InvertedPendulum preset: 100,000 branches
 #: every 250 steps, length 1, real ratio 0.05)
 BRANCHES = dict(value_branches=400, value_branch_length=1, value_real_ratio=0.05)
+#: each --values setting: its learner (``terminal_value``) and settings beyond VALUE
+LEARNED = {"td": ("td", {}), "sac": ("sac", {}), "sac_branches": ("sac", BRANCHES)}
 
 
 def trials(args: argparse.Namespace) -> list[TrialSpec]:
@@ -47,9 +49,8 @@ def trials(args: argparse.Namespace) -> list[TrialSpec]:
             for value in args.values:
                 overrides: dict[str, Any] = dict(args.pets_set)
                 if value != "none":
-                    overrides.update(VALUE, terminal_value=value.split("_")[0],
-                                     **(BRANCHES if value == "sac_branches" else {}),
-                                     **args.value_set)
+                    learner, extra = LEARNED[value]
+                    overrides.update(VALUE, terminal_value=learner, **extra, **args.value_set)
                 if args.episodes:
                     overrides["episodes"] = args.episodes
                 setting = "baseline" if value == "none" else f"value_{value}" + "".join(
@@ -82,7 +83,7 @@ def main() -> None:
     p.add_argument("--envs", nargs="+", default=["InvertedPendulum-v5"])
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--values", nargs="+", default=["none", "td"],
-                   choices=["none", "td", "sac", "sac_branches"])
+                   choices=["none", *LEARNED])
     p.add_argument("--value-set", type=_setting, nargs="*", default=[],
                    help="KEY=JSON overrides of the learned values' settings, e.g. "
                         "value_tau=0.005 value_branch_length=5")

@@ -2188,6 +2188,14 @@ def _sb3_logs(agent: MBPO, run_dir: pathlib.Path, verbose: int) -> MBPO:
 
 
 def _cli_build(args: argparse.Namespace, config: MBPOConfig, out: pathlib.Path) -> MBPO:
+    if 0 < config.steps < config.epoch_length:
+        # learn(n) takes any n (SB3's contract), but a run directory whose budget ends inside
+        # the first epoch would hold no evaluation row, curve or summary return
+        raise SystemExit(
+            f"mbrl train mbpo: --steps {config.steps} is less than one epoch (--epoch-length "
+            f"{config.epoch_length}), so the run would log no evaluation row; pass "
+            f"--epoch-length {config.steps} (or fewer) or more --steps."
+        )
     if args.algo == "sac":
         config = config.replace(model_based=False)
     agent = MBPO(

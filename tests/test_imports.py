@@ -69,3 +69,25 @@ def test_unknown_name_raises_attribute_error(package: str) -> None:
     with pytest.raises(AttributeError, match="has no attribute 'NoSuchThing'"):
         module.NoSuchThing
     assert not hasattr(module, "NoSuchThing")
+
+
+def test_torchrl_mbrl_imports_sb3_mbrl_only_in_the_cli() -> None:
+    # DESIGN.md's layering: sb3_mbrl builds on torchrl_mbrl, never the other way round; the
+    # `mbrl` CLI (and the sweep's trainables, through the same table of dotted names) reach
+    # MBPO by name at run time. Any import statement, at module level or inside a function.
+    import ast
+    from pathlib import Path
+
+    import torchrl_mbrl
+
+    root = Path(torchrl_mbrl.__file__).parent
+    offenders = []
+    for path in sorted(root.rglob("*.py")):
+        if path == root / "cli.py":
+            continue
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            offenders += [f"{path.relative_to(root)}:{node.lineno}" for n in names
+                          if n == "sb3_mbrl" or n.startswith("sb3_mbrl.")]
+    assert not offenders, f"torchrl_mbrl modules that import sb3_mbrl: {offenders}"

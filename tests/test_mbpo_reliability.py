@@ -301,6 +301,22 @@ class TestCLIRunDirectory:
         assert loaded.num_timesteps == 200 and loaded.on_nonfinite == "drop"
         assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
 
+    def test_budget_shorter_than_one_epoch_is_refused_before_the_run(
+        self, tmp_path: Path
+    ) -> None:
+        from sb3_mbrl.mbpo import cli_main
+
+        # 50 steps with 100-step epochs would end with no evaluation row: refused up front,
+        # with the flag that fixes it, and no run directory written
+        out = tmp_path / "run"
+        refusal = r"--steps 50 is less than one epoch.*--epoch-length 50"
+        with pytest.raises(SystemExit, match=refusal):
+            cli_main([*CLI_ARGS, "--steps", "50", "--out", str(out)])
+        assert not out.exists()
+        assert cli_main([*CLI_ARGS, "--steps", "50", "--epoch-length", "50", "--out",
+                         str(out)]) == 0
+        assert [r["env_steps"] for r in json.loads((out / "progress.json").read_text())] == [50]
+
     def test_env_crash_leaves_last_checkpoint(
         self, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
     ) -> None:

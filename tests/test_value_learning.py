@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import warnings
 
+import numpy as np
 import pytest
 import torch
 
@@ -66,7 +67,8 @@ class TestTD:
     def test_lambda_returns_follow_the_recursion(self, lam):
         # a terminated episode 0..4, then a piece 0..2 cut before its end (it bootstraps)
         gamma = 0.9
-        cfg = ValueConfig(terminal_value="td", value_discount=gamma, value_lambda=lam)
+        cfg = ValueConfig(terminal_value="td", value_discount=gamma, value_lambda=lam,
+                          value_clip=False)  # the recursion itself (clipping: below)
         v = TDValueLearner(chain_task(5), -ONE, ONE, cfg, seed=0)
         x = torch.tensor([0.0, 1, 2, 3, 4, 0, 1, 2])[:, None]
         v.add(x, torch.zeros_like(x), x + 1)
@@ -226,24 +228,99 @@ class TestModelBranches:
 
 
 def test_a_diverging_value_warns():
-    # rewards of the chain are 1, so at gamma 0.9 every discounted return is in [10, 10] (its
-    # values are 1 to 4.1, the lambda-returns of pieces); a mean beyond 10 +- 2 * 10 warns
+    # rewards of the chain are 1, so at gamma 0.9 every discounted return is in [0, 10] (its
+    # values are 1 to 4.1: it terminates); a mean more than 2 * 10 outside that range warns
     v = TDValueLearner(chain_task(), -ONE, ONE, ValueConfig(terminal_value="td",
                                                              value_discount=0.9))
     assert v.value_range == (0.0, 0.0)
     v.add(*chain_data())
     assert v.reward_range == (1.0, 1.0) and v.value_bound == pytest.approx(10.0)
-    for mean in (-9.0, 29.0):
+    for mean in (-19.0, 29.0):
         v._stats, v._stat_count = {"v_mean": mean}, 1
         with warnings.catch_warnings():
             warnings.simplefilter("error")  # inside the margin: no warning
             stats = v.pop_stats()
         assert stats["value/bound"] == pytest.approx(10.0) and stats["value/diverging"] == 0.0
-    for mean in (-11.0, 31.0):
+    for mean in (-21.0, 31.0):
         v._stats, v._stat_count = {"v_mean": mean}, 1
         with pytest.warns(RuntimeWarning, match=f"diverging: its mean on the last batches is "
                                                 f"{mean:g}"):
             assert v.pop_stats()["value/diverging"] == 1.0
+
+
+def _rig(net: torch.nn.Module, bias: float) -> None:
+    """Make a network's output ``bias`` everywhere (its last layer's weights zeroed)."""
+    last = [m for m in net.modules() if isinstance(m, torch.nn.Linear)][-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.fill_(bias)
+
+
+@pytest.mark.parametrize("clip", [True, False])
+@pytest.mark.parametrize("bias", [1e3, -1e3])
+def test_bootstrapped_values_are_clipped_to_the_reward_range(clip, bias):
+    # a never-terminating chain, rewards x / 4 in [0, 1]: every discounted return at gamma 0.9
+    # is in [0, 10]; target networks that say +-1000 everywhere bootstrap only inside that range
+    task = Task(env_id="loop", obs_dim=1, action_dim=1,
+                reward_fn=lambda o, a, n: o[..., 0] / 4)
+    x, a, nxt = chain_data()
+    for lam in (1.0, 0.0):  # TD(lambda) targets before the steps, TD(0) inside them
+        cfg = ValueConfig(terminal_value="td", value_discount=0.9, value_lambda=lam,
+                          value_clip=clip)
+        td = TDValueLearner(task, -ONE, ONE, cfg, seed=0)
+        td.add(x, a, nxt)
+        assert td.value_range == pytest.approx((0.0, 10.0))
+        _rig(td.target_net, bias)
+        td._prepare_update()
+        target = td._data["target"][: len(td)] if lam else (
+            td._rows(x, a, nxt)["reward"] + 0.9 * td._clip_bootstrap(
+                td.target_net(nxt).squeeze(-1)))
+        inside = bool(((target >= 0) & (target <= 10 + 1e-5)).all())
+        assert inside == clip, (lam, float(target.min()), float(target.max()))
+    sac = SACValueLearner(task, -ONE, ONE, ValueConfig(terminal_value="sac", value_discount=0.9,
+                                                       value_clip=clip), seed=0)
+    sac.add(x, a, nxt)
+    for critic in sac.target_critics:
+        _rig(critic, bias)
+    batch = {k: v[: len(sac)] for k, v in sac._data.items()}
+    target = sac._critic_target(batch)
+    # the soft value widens the range by the entropy bonus: alpha = 1 and |log pi| < 5 here
+    assert bool((target.abs() < 100).all()) == clip, (float(target.min()), float(target.max()))
+
+
+def test_truncated_episodes_keep_the_value_in_range():
+    # the swing-up's random episodes (40 steps, truncated, rewards in [0, 0.1]): each bootstraps
+    # once, at a state the value never trains on, and unclipped TD(lambda = 1) targets there
+    # went below -1 within 4 episodes (measured: -3 by episode 3, and PETS's own runs ran to
+    # 3e5); clipped, every target stays in [0, max r / (1 - gamma)]
+    from torchrl_mbrl.envs import get_task, make_env
+
+    env_id = "mbrl/CartPoleSwingUp-v0"
+    lows = {}
+    for clip in (True, False):
+        env = make_env(env_id, seed=0)
+        env.action_space.seed(0)
+        low, high = (torch.as_tensor(b, dtype=torch.float32)
+                     for b in (env.action_space.low, env.action_space.high))
+        v = TDValueLearner(get_task(env_id), low, high,
+                           ValueConfig(terminal_value="td", value_clip=clip), seed=0)
+        lo = hi = 0.0
+        for episode in range(4):
+            obs, _ = env.reset(seed=episode)
+            rows, done = [], False
+            while not done:
+                action = env.action_space.sample()
+                nxt, _, terminated, truncated, _ = env.step(action)
+                rows.append((obs, action, nxt))
+                obs, done = nxt, terminated or truncated
+            v.add(*(torch.as_tensor(np.stack(c), dtype=torch.float32) for c in zip(*rows)))
+            v.update()
+            target = v._data["target"][: len(v)]
+            lo, hi = min(lo, float(target.min())), max(hi, float(target.max()))
+        lows[clip] = lo
+        if clip:
+            assert lo >= 0.0 and hi <= v.value_range[1] + 1e-5
+    assert lows[False] < -1.0, lows  # the failure the clip prevents
 
 
 def test_config_refuses_bad_settings():

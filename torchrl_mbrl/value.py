@@ -103,6 +103,13 @@ class ValueConfig(Config):
     value_branch_capacity: int = option(
         100_000, help="model transitions kept for the value (the newest; older ones drop out)"
     )
+    value_clip: bool = option(
+        True, help="clip each bootstrapped value in the learning targets to the range the "
+                   "stored rewards allow, [min(0, min r), max(0, max r)] / (1 - gamma) (for "
+                   "sac widened by the "
+                   "batch's entropy bonus): a bootstrap at a state the value never saw (the "
+                   "last one of a truncated episode) cannot carry the targets out of range",
+    )
 
     def __post_init__(self) -> None:
         if self.terminal_value not in ("none", "sac", "td"):
@@ -310,18 +317,36 @@ class ValueLearner(nn.Module):
 
     @property
     def value_range(self) -> tuple[float, float]:
-        """``(min r, max r) / (1 - gamma)`` over the rewards stored: every discounted return
-        of them lies in this range (``(0, 0)`` before any)."""
+        """``(min(0, min r), max(0, max r)) / (1 - gamma)`` over the rewards stored: every
+        discounted return of them lies in this range, however soon its episode terminates
+        (hence the 0; ``(0, 0)`` before any reward)."""
         lo, hi = self.reward_range
         if lo > hi:
             return 0.0, 0.0
-        return lo / (1.0 - self.gamma), hi / (1.0 - self.gamma)
+        return min(0.0, lo) / (1.0 - self.gamma), max(0.0, hi) / (1.0 - self.gamma)
 
     @property
     def value_bound(self) -> float:
         """``max |r| / (1 - gamma)``: no discounted return of the stored rewards is larger in
         magnitude."""
         return max(abs(v) for v in self.value_range)
+
+    def _clip_bootstrap(self, value: torch.Tensor, bonus: torch.Tensor | None = None
+                        ) -> torch.Tensor:
+        """Bootstrapped values `[N]` clipped to :attr:`value_range` (with ``value_clip``).
+
+        ``bonus`` `[N]`, SAC's per-step entropy bonus ``-alpha log pi(a'|s')`` of the batch:
+        a soft value is a discounted sum of ``r + gamma * bonus``, so the range widens by
+        ``gamma * [min(0, min bonus), max(0, max bonus)] / (1 - gamma)``.
+        """
+        if not self.config.value_clip or self.reward_range[0] > self.reward_range[1]:
+            return value
+        lo, hi = self.value_range
+        if bonus is not None and bonus.numel():
+            scale = self.gamma / (1.0 - self.gamma)
+            lo += scale * min(0.0, float(bonus.min()))
+            hi += scale * max(0.0, float(bonus.max()))
+        return value.clamp(lo, hi)
 
     def _push_pool(self, rows: dict[str, torch.Tensor]) -> None:
         self._note_rewards(rows["reward"])
@@ -563,15 +588,23 @@ class SACValueLearner(ValueLearner):
         x = torch.cat([obs, action], dim=-1)
         return torch.cat([c(x) for c in critics], dim=-1)  # [N, 2]
 
+    @torch.no_grad()
+    def _critic_target(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The soft Bellman targets `[N]`: ``r + gamma (1 - terminated) (min_i Q'_i(s', a') +
+        bonus)``, ``a' ~ pi(.|s')``, ``bonus = -alpha log pi(a'|s')``, with the bootstrapped
+        ``min_i Q'_i`` clipped (``value_clip``)."""
+        nxt = batch["next_obs"]
+        next_act, next_logp = self._sample(nxt)
+        bonus = -self.log_alpha.exp() * next_logp
+        target_q = self._clip_bootstrap(
+            self._q(self.target_critics, nxt, next_act).min(-1).values, bonus
+        )
+        return batch["reward"] + self.gamma * (1.0 - batch["terminated"]) * (target_q + bonus)
+
     def _gradient_step(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
-        obs, act, nxt = batch["obs"], batch["action"], batch["next_obs"]
+        obs, act = batch["obs"], batch["action"]
         alpha = self.log_alpha.exp().detach()
-        with torch.no_grad():
-            next_act, next_logp = self._sample(nxt)
-            target_q = self._q(self.target_critics, nxt, next_act).min(-1).values
-            target = batch["reward"] + self.gamma * (1.0 - batch["terminated"]) * (
-                target_q - alpha * next_logp
-            )
+        target = self._critic_target(batch)
         q = self._q(self.critics, obs, act)
         critic_loss = 0.5 * (q - target[:, None]).pow(2).sum(-1).mean()
         self.critic_optimizer.zero_grad(set_to_none=True)
@@ -649,7 +682,7 @@ class TDValueLearner(ValueLearner):
         n, d = self._size, self._data
         obs, nxt = d["obs"][:n], d["next_obs"][:n]
         alive = 1.0 - d["terminated"][:n].double()
-        boot = self.target_net(nxt).squeeze(-1).double()  # V'(s_{t+1}) [N]
+        boot = self._clip_bootstrap(self.target_net(nxt).squeeze(-1)).double()  # V'(s_{t+1})
         # the last transition of each contiguous piece of episode (or of the replay)
         last = torch.ones(n, dtype=torch.bool, device=self.device)
         if n > 1:
@@ -684,7 +717,7 @@ class TDValueLearner(ValueLearner):
         else:
             with torch.no_grad():
                 target = batch["reward"] + self.gamma * (1.0 - batch["terminated"]) * (
-                    self.target_net(batch["next_obs"]).squeeze(-1)
+                    self._clip_bootstrap(self.target_net(batch["next_obs"]).squeeze(-1))
                 )
         v = self.net(batch["obs"]).squeeze(-1)
         loss = 0.5 * (v - target).pow(2).mean()

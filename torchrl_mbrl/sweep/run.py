@@ -14,6 +14,7 @@ Locally (the default) it starts an embedded Ray instance with ``num_cpus`` CPUs;
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import time
@@ -53,30 +54,26 @@ def _import_ray() -> Any:
     return ray
 
 
-def _code_roots() -> list[str]:
-    """The folders holding this checkout's ``torchrl_mbrl`` and ``sb3_mbrl``."""
-    roots = [str(Path(torchrl_mbrl.__file__).resolve().parents[1])]
-    try:
-        import sb3_mbrl
-
-        root = str(Path(sb3_mbrl.__file__).resolve().parents[1])
-        if root not in roots:
-            roots.append(root)
-    except ImportError:
-        pass
-    return roots
+def _package_dirs() -> list[str]:
+    """The folders of this checkout's ``torchrl_mbrl`` and ``sb3_mbrl`` packages (the latter
+    found with :func:`importlib.util.find_spec`, not imported: only the CLI may import it)."""
+    dirs = [str(Path(torchrl_mbrl.__file__).resolve().parent)]
+    spec = importlib.util.find_spec("sb3_mbrl")
+    if spec is not None and spec.submodule_search_locations:
+        dirs.append(str(Path(next(iter(spec.submodule_search_locations))).resolve()))
+    return list(dict.fromkeys(dirs))
 
 
 def _runtime_env(address: str | None) -> dict[str, Any]:
-    """Workers import *this* code: locally via ``PYTHONPATH``; on a cluster the two packages
-    are shipped as ``py_modules`` (the cluster's Python needs the dependencies)."""
+    """Workers import *this* code: locally via ``PYTHONPATH`` (the packages' parent folders);
+    on a cluster the two package folders are shipped as ``py_modules`` (the cluster's Python
+    needs the dependencies)."""
     if address is None:
-        parts = [*_code_roots(), *os.environ.get("PYTHONPATH", "").split(os.pathsep)]
+        roots = [str(Path(d).parent) for d in _package_dirs()]
+        parts = [*roots, *os.environ.get("PYTHONPATH", "").split(os.pathsep)]
         path = os.pathsep.join(dict.fromkeys(p for p in parts if p))
         return {"env_vars": {"PYTHONPATH": path}}
-    import sb3_mbrl
-
-    return {"py_modules": [torchrl_mbrl, sb3_mbrl]}
+    return {"py_modules": _package_dirs()}
 
 
 def run_sweep(

@@ -106,9 +106,9 @@ class ValueConfig(Config):
     value_clip: bool = option(
         True, help="clip each bootstrapped value in the learning targets to the range the "
                    "stored rewards allow, [min(0, min r), max(0, max r)] / (1 - gamma) (for "
-                   "sac widened by the "
-                   "batch's entropy bonus): a bootstrap at a state the value never saw (the "
-                   "last one of a truncated episode) cannot carry the targets out of range",
+                   "sac widened by the batch's entropy bonus): a bootstrap at a state the "
+                   "value never saw (the last one of a truncated episode) cannot carry the "
+                   "targets out of range",
     )
 
     def __post_init__(self) -> None:

@@ -140,6 +140,20 @@ class TestGPFit:
         again = GPDynamics(max_inducing=40, sparse_fit_iters=40, device=device, seed=0).fit(X, Y)
         assert torch.equal(sparse.inducing, again.inducing)
 
+    @pytest.mark.parametrize("max_inducing", [None, 30], ids=["full", "fitc"])
+    def test_fit_does_not_depend_on_the_data_layout(self, max_inducing) -> None:
+        # a trainer's data may be column-major (a transpose of a stack) in one run and
+        # row-major (loaded from a checkpoint) in its resumed twin: same values, same seed,
+        # bit-identical GP (on an AVX2 EPYC the column-major fit parted by 1e-3 in its NLL)
+        X, Y = _data(80, seed=7)
+        column_major = X.t().contiguous().t()
+        assert torch.equal(column_major, X) and column_major.stride() != X.stride()
+        fits = [GPDynamics(max_inducing=max_inducing, fit_iters=20, sparse_fit_iters=20,
+                           seed=0).fit(x, Y) for x in (X, column_major)]
+        for name, value in fits[0].get_state().items():
+            assert value is None or torch.equal(value, fits[1].get_state()[name]), name
+        assert fits[0].last_report.neg_mll == fits[1].last_report.neg_mll
+
     def test_save_load_round_trip(self) -> None:
         X, Y = _data(40, seed=5)
         gp = GPDynamics(seed=0, fit_iters=30).fit(X, Y)

@@ -224,7 +224,10 @@ class GPDynamics(nn.Module):
 
     # ------------------------------------------------------------------ fitting
     def _as_tensor(self, x: Tensor, name: str) -> Tensor:
-        x = torch.as_tensor(x).to(device=self.device, dtype=self.dtype)
+        # Row-major whatever the caller's layout: BLAS kernels may round differently for a
+        # transposed operand (measured on an AVX2 AMD EPYC: a fit on column-major data parted
+        # from the same fit on row-major data), and a resumed run's data come back row-major.
+        x = torch.as_tensor(x).to(device=self.device, dtype=self.dtype).contiguous()
         if not torch.isfinite(x).all():
             raise ValueError(f"{name} contains NaN or inf; drop those transitions before fitting")
         return x

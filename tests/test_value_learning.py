@@ -272,9 +272,7 @@ def test_bootstrapped_values_are_clipped_to_the_reward_range(clip, bias):
         assert td.value_range == pytest.approx((0.0, 10.0))
         _rig(td.target_net, bias)
         td._prepare_update()
-        target = td._data["target"][: len(td)] if lam else (
-            td._rows(x, a, nxt)["reward"] + 0.9 * td._clip_bootstrap(
-                td.target_net(nxt).squeeze(-1)))
+        target = td._critic_target({k: v[: len(td)] for k, v in td._data.items()})
         inside = bool(((target >= 0) & (target <= 10 + 1e-5)).all())
         assert inside == clip, (lam, float(target.min()), float(target.max()))
     sac = SACValueLearner(task, -ONE, ONE, ValueConfig(terminal_value="sac", value_discount=0.9,

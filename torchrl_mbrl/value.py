@@ -342,11 +342,12 @@ class ValueLearner(nn.Module):
         if not self.config.value_clip or self.reward_range[0] > self.reward_range[1]:
             return value
         lo, hi = self.value_range
-        if bonus is not None and bonus.numel():
-            scale = self.gamma / (1.0 - self.gamma)
-            lo += scale * min(0.0, float(bonus.min()))
-            hi += scale * max(0.0, float(bonus.max()))
-        return value.clamp(lo, hi)
+        if bonus is None or not bonus.numel():
+            return value.clamp(lo, hi)
+        # tensor bounds: no host sync inside the gradient steps
+        scale = self.gamma / (1.0 - self.gamma)
+        return value.clamp(lo + scale * bonus.min().clamp(max=0.0),
+                           hi + scale * bonus.max().clamp(min=0.0))
 
     def _push_pool(self, rows: dict[str, torch.Tensor]) -> None:
         self._note_rewards(rows["reward"])
@@ -711,14 +712,19 @@ class TDValueLearner(ValueLearner):
         buf[:n] = target.float()
         d["target"] = buf
 
-    def _gradient_step(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+    @torch.no_grad()
+    def _critic_target(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The regression targets `[N]`: the TD(lambda) targets :meth:`_prepare_update` stored,
+        or (lambda = 0) ``r + gamma (1 - terminated) V'(s')`` with ``V'`` clipped
+        (``value_clip``)."""
         if "target" in batch:
-            target = batch["target"]
-        else:
-            with torch.no_grad():
-                target = batch["reward"] + self.gamma * (1.0 - batch["terminated"]) * (
-                    self._clip_bootstrap(self.target_net(batch["next_obs"]).squeeze(-1))
-                )
+            return batch["target"]
+        return batch["reward"] + self.gamma * (1.0 - batch["terminated"]) * (
+            self._clip_bootstrap(self.target_net(batch["next_obs"]).squeeze(-1))
+        )
+
+    def _gradient_step(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+        target = self._critic_target(batch)
         v = self.net(batch["obs"]).squeeze(-1)
         loss = 0.5 * (v - target).pow(2).mean()
         self.optimizer.zero_grad(set_to_none=True)

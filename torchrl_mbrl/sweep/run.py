@@ -61,7 +61,7 @@ def _package_dirs() -> list[str]:
     spec = importlib.util.find_spec("sb3_mbrl")
     if spec is not None and spec.submodule_search_locations:
         dirs.append(str(Path(next(iter(spec.submodule_search_locations))).resolve()))
-    return list(dict.fromkeys(dirs))
+    return dirs
 
 
 def _runtime_env(address: str | None) -> dict[str, Any]:

@@ -297,6 +297,13 @@ class MBPOConfig(Config):
         if self.lens_horizon < 1:
             raise ValueError(f"lens_horizon must be a positive integer, got {self.lens_horizon}.")
 
+    @property
+    def steps_below_one_epoch(self) -> bool:
+        """Whether ``steps`` ends inside the first epoch (``0 < steps < epoch_length``): a run of
+        that budget (``mbrl train``, a sweep trial) would log no evaluation row. ``learn(n)``
+        itself takes any ``n``, as SB3's does."""
+        return 0 < self.steps < self.epoch_length
+
     def dynamics_model_kwargs(self) -> dict[str, Any]:
         """Keywords of the :class:`~torchrl_mbrl.models.DynamicsModel` beyond its sizes:
         ``hidden_sizes``, ``trainer_kwargs`` and :attr:`dynamics_kwargs`."""
@@ -2188,9 +2195,7 @@ def _sb3_logs(agent: MBPO, run_dir: pathlib.Path, verbose: int) -> MBPO:
 
 
 def _cli_build(args: argparse.Namespace, config: MBPOConfig, out: pathlib.Path) -> MBPO:
-    if 0 < config.steps < config.epoch_length:
-        # learn(n) takes any n (SB3's contract), but a run directory whose budget ends inside
-        # the first epoch would hold no evaluation row, curve or summary return
+    if config.steps_below_one_epoch:  # no evaluation row, curve or summary return
         raise SystemExit(
             f"mbrl train mbpo: --steps {config.steps} is less than one epoch (--epoch-length "
             f"{config.epoch_length}), so the run would log no evaluation row; pass "

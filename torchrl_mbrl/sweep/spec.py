@@ -201,7 +201,7 @@ class TrialSpec:
                 would end without a result.
         """
         config = _algo(self.algo).make_config(self.env, dict(self.overrides))
-        if self.algo in ("mbpo", "sac") and 0 < config.steps < config.epoch_length:
+        if self.algo in ("mbpo", "sac") and config.steps_below_one_epoch:
             raise ValueError(
                 f"{self.algo} on {self.env}: steps={config.steps} is less than one epoch "
                 f"(epoch_length={config.epoch_length}), so the trial would log no evaluation "

@@ -26,7 +26,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("torchrl_mbrl", "sb3_mbrl")
 # private helpers with an __all__ of their own, documented through the names they serve
-UNDOCUMENTED_MODULES = {"torchrl_mbrl._lazy"}
+UNDOCUMENTED_MODULES = {"torchrl_mbrl._common.lazy"}
 
 PAGES = {
     "landing": ("", "torchrl_mbrl / sb3_mbrl"),

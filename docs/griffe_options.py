@@ -1,4 +1,4 @@
-"""A griffe extension: config fields declared with ``torchrl_mbrl.config.option`` render as
+"""A griffe extension: config fields declared with ``torchrl_mbrl._common.config.option`` render as
 their default value, documented by their help text and command-line flag.
 
 ``horizon: int = option(15, flag="--horizon", help="planning horizon")`` would otherwise

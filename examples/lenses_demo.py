@@ -3,7 +3,7 @@
 The reference text judges a world model through three lenses (predictive fidelity,
 uncertainty quality, decision usefulness) and warns that they can disagree. This script
 builds the two disagreements it names and measures them with the library's lens functions
-(:mod:`torchrl_mbrl.lenses`, the keys every run logs):
+(:mod:`torchrl_mbrl.diagnostics.lenses`, the keys every run logs):
 
 (a) **A biased model that is accurate on the data but exploited by the optimiser.** The
     scalar system of ``examples/model_bias_toy.py``, ``s' = 0.9 s + 0.5 a + eps`` with
@@ -50,7 +50,7 @@ from torch import Tensor
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from model_bias_toy import BIASED_MODEL, NOISE_STD, TRUE_SYSTEM, LinearSystem
 
-from torchrl_mbrl.lenses import (
+from torchrl_mbrl.diagnostics.lenses import (
     decision_metrics,
     fidelity_metrics,
     uncertainty_metrics,
@@ -238,11 +238,11 @@ def overconfident_ensemble_demo(
     ``s`` in ``[-1, 1]**2``. The proper one is the PETS recipe (a bootstrap resample per
     member, learned log-variance bounds with their penalty); the overconfident one trains
     every member on the same rows and has no log-variance bounds (:data:`OVERCONFIDENT`).
-    Both are scored by :func:`~torchrl_mbrl.lenses.model_lens_metrics` on 2000 fresh
+    Both are scored by :func:`~torchrl_mbrl.diagnostics.lenses.model_lens_metrics` on 2000 fresh
     transitions from the training region and 2000 from a shifted one, ``s`` in
     ``[0.5, 1.2]**2`` (partly outside the data). ``off_support_fraction`` is the share of
     fresh rows whose ensemble disagreement exceeds the 95th percentile of the disagreement
-    at the training rows (:func:`~torchrl_mbrl.lenses.off_support_fraction`).
+    at the training rows (:func:`~torchrl_mbrl.diagnostics.lenses.off_support_fraction`).
 
     Expected: the overconfident ensemble's mean is as good or better (its members use all
     rows), so ``fidelity/fresh_mse`` does not flag it; its ``uncertainty/coverage_*`` fall
@@ -253,7 +253,11 @@ def overconfident_ensemble_demo(
         ``{"proper / in", "proper / shifted", "overconfident / in",
         "overconfident / shifted"}`` -> lens keys.
     """
-    from torchrl_mbrl.lenses import model_lens_metrics, model_spread, off_support_fraction
+    from torchrl_mbrl.diagnostics.lenses import (
+        model_lens_metrics,
+        model_spread,
+        off_support_fraction,
+    )
     from torchrl_mbrl.models import DynamicsModel
 
     train = _ensemble_data(num_train, -1.0, 1.0, seed)

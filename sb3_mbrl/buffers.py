@@ -13,7 +13,7 @@ from stable_baselines3.common.preprocessing import get_obs_shape
 from stable_baselines3.common.type_aliases import DictReplayBufferSamples, ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
 
-from torchrl_mbrl.io import load_checkpoint, save_checkpoint
+from torchrl_mbrl._common.serialization import load_checkpoint, save_checkpoint
 
 __all__ = ["MixedReplayBuffer", "ModelPool"]
 
@@ -48,7 +48,8 @@ class ModelPool:
 
     :meth:`add` refuses rows with a non-finite value (they are dropped and counted, never
     stored). :meth:`save` / :meth:`load` write and read the pool with
-    :func:`torchrl_mbrl.io.save_checkpoint` (``weights_only`` loading: nothing is unpickled).
+    :func:`torchrl_mbrl._common.serialization.save_checkpoint` (``weights_only`` loading: nothing
+    is unpickled).
 
     :param observation_space: The env's observation space (``Box``, ``MultiBinary`` or ``Dict``)
     :param action_dim: Flat action size

@@ -32,10 +32,9 @@ from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 from stable_baselines3.sac.policies import SACPolicy
 
 from sb3_mbrl.buffers import MixedReplayBuffer, ModelPool, _obs_map, _take
-from torchrl_mbrl.checks import NonFiniteError, check_transition, is_finite
-from torchrl_mbrl.config import Config, option, spawn_seeds
-from torchrl_mbrl.experiment import RunDirMixin, train_cli
-from torchrl_mbrl.io import (
+from torchrl_mbrl._common.config import Config, option, spawn_seeds
+from torchrl_mbrl._common.nonfinite import NonFiniteError, check_transition, is_finite
+from torchrl_mbrl._common.serialization import (
     CheckpointError,
     atomic_write,
     check_writable,
@@ -43,7 +42,7 @@ from torchrl_mbrl.io import (
     load_checkpoint,
     save_checkpoint,
 )
-from torchrl_mbrl.lenses import (
+from torchrl_mbrl.diagnostics.lenses import (
     LENS_KEYS,
     OPEN_LOOP_HORIZONS,
     decision_metrics,
@@ -53,6 +52,7 @@ from torchrl_mbrl.lenses import (
     open_loop_metrics,
 )
 from torchrl_mbrl.models.config import EnsembleConfig
+from torchrl_mbrl.runs.run_dir import RunDirMixin, train_cli
 
 __all__ = ["MBPO", "MBPOConfig", "SACOptions", "cli_main"]
 
@@ -584,7 +584,8 @@ class MBPO(RunDirMixin, SAC):
         next-state prediction, exceeds it; the transition is not stored),
         ``on_nonfinite`` (what a real transition with a NaN/inf observation, next
         observation, reward or action does, checked before SB3 stores it: ``"raise"``
-        (default) stops with a :class:`torchrl_mbrl.checks.NonFiniteError` naming the env id,
+        (default) stops with a :class:`torchrl_mbrl._common.nonfinite.NonFiniteError` naming the
+        env id,
         the env step and the field; ``"drop"`` drops it, counted under
         ``rollout/nonfinite_dropped``; with several envs the whole VecEnv step is dropped),
         ``small_data_scaling`` (the rule above; default True), ``eval_episodes`` (5),
@@ -842,7 +843,7 @@ class MBPO(RunDirMixin, SAC):
         as SB3's ``EvalCallback`` does), ``train_return``, ``episodes``,
         ``wall_time_s``, ``cpu_time_s`` (this run's learn() time, resumes included) and the
         latest ``model/*`` statistics, and (``lenses=True``) the latest refit's lens keys
-        (:data:`torchrl_mbrl.lenses.LENS_KEYS`: ``fidelity/*``, ``uncertainty/*``,
+        (:data:`torchrl_mbrl.diagnostics.lenses.LENS_KEYS`: ``fidelity/*``, ``uncertainty/*``,
         ``decision/*``; also recorded to SB3's logger under the same names): the keys
         measured before the refit on the transitions collected since the previous one
         (:meth:`lens_metrics`) and the refit's ``fidelity/holdout_nll``/``holdout_mse``
@@ -1334,11 +1335,12 @@ class MBPO(RunDirMixin, SAC):
     ) -> dict[str, float]:
         """
         The three lenses of the current :attr:`dynamics_model` on the newest ``env_steps``
-        real env steps (:mod:`torchrl_mbrl.lenses`' keys; ``learn`` calls it before each refit
+        real env steps (:mod:`torchrl_mbrl.diagnostics.lenses`' keys; ``learn`` calls it before
+        each refit
         with the steps since the last fit, which the model has not seen).
 
         - ``fidelity/fresh_*``, ``uncertainty/*``: one-step predictions of those transitions
-          (:func:`~torchrl_mbrl.lenses.model_lens_metrics`, standardised target units);
+          (:func:`~torchrl_mbrl.diagnostics.lenses.model_lens_metrics`, standardised target units);
         - ``fidelity/open_loop_rmse_h{h}``: the model rolled open-loop under the executed
           actions along the executed trajectory (env units), from start states of every
           contiguous piece of it (episode ends break it; per env), the pieces' RMSEs pooled
@@ -1999,7 +2001,7 @@ class MBPO(RunDirMixin, SAC):
 
         The file is checked first, so that a truncated or corrupt zip, a PETS/PILCO
         checkpoint or a zip with missing entries is refused with a message naming the problem
-        (:class:`torchrl_mbrl.io.CheckpointError`).
+        (:class:`torchrl_mbrl._common.serialization.CheckpointError`).
 
         :param path: The zip file (``.zip`` may be left out) or a file object
         :param env: The env to run the agent on: a gym env, a VecEnv, or an id (built with
@@ -2079,7 +2081,8 @@ class MBPO(RunDirMixin, SAC):
         """
         Save :attr:`dynamics_model` to a file that loads without unpickling anything.
 
-        The file (``torchrl_mbrl.io.save_checkpoint``, kind ``"mbpo_dynamics"``) holds the
+        The file (``torchrl_mbrl._common.serialization.save_checkpoint``, kind ``"mbpo_dynamics"``)
+        holds the
         model's ``state_dict``, its optimiser's state and the plain constructor arguments;
         :meth:`load_dynamics_model` reads it with ``torch.load(..., weights_only=True)``.
 

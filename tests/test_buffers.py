@@ -11,7 +11,7 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import DictReplayBuffer, NStepReplayBuffer, ReplayBuffer
 
 from sb3_mbrl import MixedReplayBuffer, ModelPool
-from torchrl_mbrl.io import CheckpointError
+from torchrl_mbrl._common.serialization import CheckpointError
 
 OBS = spaces.Box(-np.inf, np.inf, (3,), np.float32)
 ACT = spaces.Box(-2.0, 2.0, (2,), np.float32)

@@ -10,8 +10,8 @@ from typing import Any, ClassVar, Literal
 
 import pytest
 
-from torchrl_mbrl.config import Config, option, spawn_seeds
-from torchrl_mbrl.experiment import RunDirMixin, train_cli
+from torchrl_mbrl._common.config import Config, option, spawn_seeds
+from torchrl_mbrl.runs.run_dir import RunDirMixin, train_cli
 
 
 @dataclasses.dataclass

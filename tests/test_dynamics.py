@@ -7,7 +7,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_mbrl.checks import NonFiniteError
+from torchrl_mbrl._common.nonfinite import NonFiniteError
 from torchrl_mbrl.envs import Task, get_task, make_env
 from torchrl_mbrl.models import DynamicsModel
 from torchrl_mbrl.models.metrics import calibration, evaluate_dynamics, open_loop_error

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from torchrl_mbrl import cli
-from torchrl_mbrl.experiment import RunLogger
+from torchrl_mbrl.runs.run_dir import RunLogger
 
 
 class TestRunLogger:

@@ -1,4 +1,5 @@
-"""torchrl_mbrl.io: atomic writes under failing disks, safe kind-tagged checkpoints."""
+"""torchrl_mbrl._common.serialization: atomic writes under failing disks, safe kind-tagged
+checkpoints."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchrl_mbrl.io import (
+from torchrl_mbrl._common.serialization import (
     CheckpointError,
     atomic_write,
     check_writable,
@@ -23,7 +24,7 @@ from torchrl_mbrl.io import (
 
 class TestAtomicWrite:
     def test_error_inside_keeps_previous_and_leaves_no_temp(self, tmp_path: Path) -> None:
-        from torchrl_mbrl.io import atomic_open
+        from torchrl_mbrl._common.serialization import atomic_open
 
         p = atomic_write(tmp_path / "f.json", "old")
         with pytest.raises(RuntimeError), atomic_open(p) as f:
@@ -39,7 +40,7 @@ class TestAtomicWrite:
             f"""
             import errno, resource, signal, sys, torch
             sys.path.insert(0, {str(Path(__file__).resolve().parents[1])!r})
-            from torchrl_mbrl.io import save_checkpoint
+            from torchrl_mbrl._common.serialization import save_checkpoint
             path = {str(tmp_path / "ck.pt")!r}
             save_checkpoint({{"w": torch.zeros(10)}}, path, kind="pets")
             signal.signal(signal.SIGXFSZ, signal.SIG_IGN)

@@ -1,4 +1,4 @@
-"""The per-run lens report (torchrl_mbrl.lens_report): figures, lenses.md, trends, errors."""
+"""The per-run lens report (torchrl_mbrl.diagnostics.report): figures, lenses.md, trends, errors."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ from typing import Any
 
 import pytest
 
-from torchrl_mbrl.lens_report import lens_trends, main, report_run
-from torchrl_mbrl.lenses import LENS_KEYS
+from torchrl_mbrl.diagnostics.lenses import LENS_KEYS
+from torchrl_mbrl.diagnostics.report import lens_trends, main, report_run
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -127,8 +127,8 @@ class TestReportRun:
         assert exc.value.code == 2 and "no progress.json" in capsys.readouterr().err
 
     def test_runs_as_a_module(self) -> None:
-        # `python -m torchrl_mbrl.lens_report` reaches main(): --help needs no run dir
-        out = subprocess.run([sys.executable, "-m", "torchrl_mbrl.lens_report", "--help"],
+        # `python -m torchrl_mbrl.diagnostics.report` reaches main(): --help needs no run dir
+        out = subprocess.run([sys.executable, "-m", "torchrl_mbrl.diagnostics.report", "--help"],
                              capture_output=True, text=True, check=True).stdout
         assert "RUN_DIR" in out or "run_dir" in out
 
@@ -140,7 +140,7 @@ def test_trend_tolerance() -> None:
 
 
 def test_open_loop_profiles_pick_first_middle_last() -> None:
-    from torchrl_mbrl.lens_report import _open_loop_profiles
+    from torchrl_mbrl.diagnostics.report import _open_loop_profiles
 
     rows = [{"env_steps": 100 * i, **{f"fidelity/open_loop_rmse_h{h}": h / i for h in
                                       (1, 5, 10)}} for i in range(1, 6)]

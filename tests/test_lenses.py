@@ -1,4 +1,5 @@
-"""The three-lens metrics (torchrl_mbrl.lenses): each one responds to what it is meant to see."""
+"""The three-lens metrics (torchrl_mbrl.diagnostics.lenses): each one responds to what it is meant
+to see."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import math
 import pytest
 import torch
 
-from torchrl_mbrl.lenses import (
+from torchrl_mbrl.diagnostics.lenses import (
     LENS_KEYS,
     LENS_PREFIXES,
     decision_metrics,

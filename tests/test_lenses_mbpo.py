@@ -18,7 +18,7 @@ from stable_baselines3.common.logger import configure
 from test_mbpo import tiny
 
 from sb3_mbrl import MBPO
-from torchrl_mbrl.lenses import LENS_KEYS
+from torchrl_mbrl.diagnostics.lenses import LENS_KEYS
 
 #: keys every refit after the first one measures on a Pendulum run
 MEASURED = list(LENS_KEYS)

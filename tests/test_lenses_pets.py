@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from torchrl_mbrl.diagnostics.lenses import LENS_KEYS, OPEN_LOOP_HORIZONS, lens_keys
 from torchrl_mbrl.envs import ModelEnv, get_task
-from torchrl_mbrl.lenses import LENS_KEYS, OPEN_LOOP_HORIZONS, lens_keys
 from torchrl_mbrl.models import DynamicsModel
 from torchrl_mbrl.pets import PETS
 from torchrl_mbrl.planners import PETSPlanner
@@ -85,7 +85,7 @@ class TestPETSLensRows:
         again = PETS(ENV, seed=0, max_episode_steps=STEPS, **TINY).learn(1)
         obs, act, nxt = run.dataset()
         assert torch.equal(again.dataset()[0], obs[: 2 * STEPS])
-        from torchrl_mbrl.lenses import model_lens_metrics
+        from torchrl_mbrl.diagnostics.lenses import model_lens_metrics
 
         fresh = model_lens_metrics(again.model, obs[2 * STEPS :], act[2 * STEPS :],
                                    nxt[2 * STEPS :])

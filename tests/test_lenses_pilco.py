@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchrl_mbrl.lenses import LENS_KEYS, OPEN_LOOP_HORIZONS, lens_keys
+from torchrl_mbrl.diagnostics.lenses import LENS_KEYS, OPEN_LOOP_HORIZONS, lens_keys
 from torchrl_mbrl.pilco import PILCO
 
 HORIZON = 10  # open-loop horizons 1, 5, 10 fit; 25 does not

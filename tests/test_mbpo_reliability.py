@@ -26,8 +26,8 @@ from stable_baselines3.common.noise import ActionNoise
 from test_mbpo import tiny
 
 from sb3_mbrl import MBPO
-from torchrl_mbrl.checks import NonFiniteError
-from torchrl_mbrl.io import CheckpointError, save_checkpoint
+from torchrl_mbrl._common.nonfinite import NonFiniteError
+from torchrl_mbrl._common.serialization import CheckpointError, save_checkpoint
 from torchrl_mbrl.models import DynamicsModel
 
 # tiny(): learning_starts=100 and model_train_freq=100, so the first model fit is at step 101

@@ -176,10 +176,11 @@ def test_sb3_mbrl_imports_only_the_ground_floor() -> None:
     import ast
 
     allowed = {
-        "torchrl_mbrl.checks", "torchrl_mbrl.config", "torchrl_mbrl.experiment",
-        "torchrl_mbrl.io", "torchrl_mbrl.models.config", "torchrl_mbrl.models.dynamics",
+        "torchrl_mbrl._common.nonfinite", "torchrl_mbrl._common.config",
+        "torchrl_mbrl.runs.run_dir", "torchrl_mbrl._common.serialization",
+        "torchrl_mbrl.models.config", "torchrl_mbrl.models.dynamics",
         "torchrl_mbrl.models.termination", "torchrl_mbrl.envs.tasks",
-        "torchrl_mbrl.envs.wrappers", "torchrl_mbrl.lenses",
+        "torchrl_mbrl.envs.wrappers", "torchrl_mbrl.diagnostics.lenses",
     }  # fmt: skip
     root = Path(__file__).resolve().parents[1] / "sb3_mbrl"
     found = set()

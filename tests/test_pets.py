@@ -19,7 +19,7 @@ from torchrl.collectors import Collector
 from torchrl.envs import GymWrapper, InitTracker, TransformedEnv
 
 from torchrl_mbrl import cli
-from torchrl_mbrl.config import spawn_seeds
+from torchrl_mbrl._common.config import spawn_seeds
 from torchrl_mbrl.envs import get_task, make_env
 from torchrl_mbrl.envs.model_env import ModelEnv
 from torchrl_mbrl.models import DynamicsModel

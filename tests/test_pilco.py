@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchrl_mbrl.config import spawn_seeds
+from torchrl_mbrl._common.config import spawn_seeds
 from torchrl_mbrl.pilco import PILCO, GPDynamics, RBFController, get_setup
 from torchrl_mbrl.pilco.trainer import SEED_STREAMS, PILCOConfig, cli_main
 

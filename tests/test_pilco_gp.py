@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from torchrl_mbrl.checks import NonFiniteError
+from torchrl_mbrl._common.nonfinite import NonFiniteError
 from torchrl_mbrl.pilco.gp import GPDynamics, GPNumericalError
 from torchrl_mbrl.pilco.moments import se_kernel, se_moment_match
 

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from tensordict import TensorDict
 from torchrl.envs import StepCounter, TransformedEnv
 
-from torchrl_mbrl.checks import NonFiniteError
+from torchrl_mbrl._common.nonfinite import NonFiniteError
 from torchrl_mbrl.envs import ModelEnv, Task
 from torchrl_mbrl.models import DynamicsModel
 from torchrl_mbrl.planners import PETSPlanner

@@ -12,7 +12,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 
-from torchrl_mbrl.checks import NonFiniteError
+from torchrl_mbrl._common.nonfinite import NonFiniteError
 from torchrl_mbrl.envs import get_task
 from torchrl_mbrl.envs.model_env import ModelEnv
 from torchrl_mbrl.models import DynamicsModel

@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 import torch
 
-import torchrl_mbrl.io as tio
-from torchrl_mbrl.checks import NonFiniteError
+import torchrl_mbrl._common.serialization as tio
+from torchrl_mbrl._common.nonfinite import NonFiniteError
+from torchrl_mbrl._common.serialization import CheckpointError
 from torchrl_mbrl.envs import make_env
-from torchrl_mbrl.io import CheckpointError
 from torchrl_mbrl.models import DynamicsModel
 from torchrl_mbrl.pets import PETS
 from torchrl_mbrl.pilco import PILCO

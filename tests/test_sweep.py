@@ -194,7 +194,7 @@ def test_report_of_a_single_run_dir_goes_to_the_per_run_report(tmp_path, capsys)
 
     (tmp_path / "progress.json").write_text("[]")
     try:
-        import torchrl_mbrl.lens_report  # noqa: F401  (issue 17's per-run report)
+        import torchrl_mbrl.diagnostics.report  # noqa: F401  (issue 17's per-run report)
     except ImportError:
         assert main(["report", str(tmp_path)]) == 2
         assert "per-run report" in capsys.readouterr().out

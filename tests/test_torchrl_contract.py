@@ -29,7 +29,7 @@ from torchrl.envs import (
 from torchrl.envs.transforms import Transform
 from torchrl.envs.utils import check_env_specs
 
-from torchrl_mbrl.checks import NonFiniteError
+from torchrl_mbrl._common.nonfinite import NonFiniteError
 from torchrl_mbrl.envs import FlattenGoal, ModelEnv, Task, get_task
 from torchrl_mbrl.models import DynamicsModel
 from torchrl_mbrl.planners import PETSPlanner

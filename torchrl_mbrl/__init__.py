@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 
 import gymnasium as _gym
 
-from torchrl_mbrl._lazy import lazy_exports
+from torchrl_mbrl._common.lazy import lazy_exports
 
 if TYPE_CHECKING:
     from torchrl_mbrl.envs.tasks import Task, get_task, register_task

@@ -28,22 +28,22 @@ from torchrl.envs import EnvBase, GymWrapper, default_info_dict_reader
 from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
-from torchrl_mbrl.checks import check_transition
-from torchrl_mbrl.config import Config, option, spawn_seeds
-from torchrl_mbrl.envs import Task, get_task, make_env
-from torchrl_mbrl.envs.model_env import ModelEnv
-from torchrl_mbrl.experiment import RunDirMixin, train_cli
-from torchrl_mbrl.io import CheckpointError, load_checkpoint, save_checkpoint
-from torchrl_mbrl.lenses import (
+from torchrl_mbrl._common.config import Config, option, spawn_seeds
+from torchrl_mbrl._common.nonfinite import check_transition
+from torchrl_mbrl._common.serialization import CheckpointError, load_checkpoint, save_checkpoint
+from torchrl_mbrl.diagnostics.lenses import (
     decision_metrics,
     model_lens_metrics,
     off_support_fraction,
     open_loop_metrics,
     spread_score,
 )
+from torchrl_mbrl.envs import Task, get_task, make_env
+from torchrl_mbrl.envs.model_env import ModelEnv
 from torchrl_mbrl.models import DynamicsModel
 from torchrl_mbrl.models.config import EnsembleConfig
 from torchrl_mbrl.planners import PETSPlanner, PlanEvaluation, PlannerConfig
+from torchrl_mbrl.runs.run_dir import RunDirMixin, train_cli
 from torchrl_mbrl.value import ValueConfig, ValueLearner, make_value_learner
 
 __all__ = ["DEFAULT_ENV", "PETS", "PETSConfig", "cli_main"]
@@ -232,7 +232,8 @@ def _planned_inputs(evaluation: PlanEvaluation) -> tuple[torch.Tensor, torch.Ten
 
 @torch.no_grad()
 def _epistemic_spread(model: DynamicsModel, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-    """`[N]` the model's epistemic spread (standardised, :func:`~torchrl_mbrl.lenses.spread_score`)
+    """`[N]` the model's epistemic spread (standardised,
+    :func:`~torchrl_mbrl.diagnostics.lenses.spread_score`)
     at ``obs`` `[N, o]`, ``act`` `[N, a]`; ``inf`` where a state or the prediction is not
     finite (a diverged imagined state is off the support by any measure)."""
     spread = torch.full((obs.shape[0],), math.inf)
@@ -509,7 +510,7 @@ class PETS(RunDirMixin):
     ) -> dict[str, float]:
         """The lens keys of the planned episode that just ended, before any refit.
 
-        - fidelity/uncertainty: :func:`~torchrl_mbrl.lenses.model_lens_metrics` of the
+        - fidelity/uncertainty: :func:`~torchrl_mbrl.diagnostics.lenses.model_lens_metrics` of the
           current model on the transitions stored since its last fit (the fresh data);
         - open-loop RMSE along the episode's executed trajectory under its actions (when its
           stored transitions are contiguous, i.e. none was dropped);
@@ -769,7 +770,8 @@ class PETS(RunDirMixin):
         agent plans the same next action), the data, the counters and the rows.
 
         The file holds only tensors and plain containers, written atomically (a failing write
-        leaves the previous file intact) with :func:`torchrl_mbrl.io.save_checkpoint`. Torch's
+        leaves the previous file intact) with
+        :func:`torchrl_mbrl._common.serialization.save_checkpoint`. Torch's
         global RNG is not saved: nothing in the loop draws from it. A torchrl env that wraps
         no gymnasium env keeps its own RNG (not saved).
         """

@@ -23,7 +23,7 @@ value is in the planner's reward units):
 
 Truncation by time limit is not termination: its transitions bootstrap. Both learners are
 plain torch, because every draw must come from the learner's own ``torch.Generator`` (its
-stream of :func:`~torchrl_mbrl.config.spawn_seeds`), so that a run is reproducible and its
+stream of :func:`~torchrl_mbrl._common.config.spawn_seeds`), so that a run is reproducible and its
 checkpoint resumes the same stream; TorchRL's ``SACLoss`` samples from torch's global
 generator, which nothing in the PETS loop draws from. (It was also 1.8x slower per gradient
 step here: 49 vs 27 ms, 64 x 64 networks, batch 256, one thread on the loaded 2-core Xeon.)
@@ -41,7 +41,7 @@ import torch
 from torch import nn
 from torchrl.modules import MLP
 
-from torchrl_mbrl.config import Config, option
+from torchrl_mbrl._common.config import Config, option
 from torchrl_mbrl.envs.tasks import Task
 
 __all__ = ["SACValueLearner", "TDValueLearner", "ValueConfig", "ValueLearner", "make_value_learner"]

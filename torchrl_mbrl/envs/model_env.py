@@ -17,7 +17,7 @@ from torch import Tensor
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 
-from torchrl_mbrl.checks import NonFiniteError
+from torchrl_mbrl._common.nonfinite import NonFiniteError
 
 if TYPE_CHECKING:
     from torchrl_mbrl.envs.tasks import Task
@@ -58,7 +58,8 @@ class ModelEnv(ModelBasedEnvBase):
     done rows from fresh start states (``initial_obs``), as for any TorchRL env;
     :class:`~torchrl_mbrl.planners.PETSPlanner` steps such envs without auto-resets.
     :meth:`step` casts the observation and action to float32 and raises
-    :class:`~torchrl_mbrl.checks.NonFiniteError` when the model produces a non-finite next
+    :class:`~torchrl_mbrl._common.nonfinite.NonFiniteError` when the model produces a non-finite
+    next
     observation or reward (a diverged or NaN model must not look like a plausible one).
 
     Observation transforms that rewrite ``"observation"`` (e.g. ``ObservationNorm``) also

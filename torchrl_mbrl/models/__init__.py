@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from torchrl_mbrl._lazy import lazy_exports
+from torchrl_mbrl._common.lazy import lazy_exports
 
 if TYPE_CHECKING:
     from torchrl_mbrl.models.config import EnsembleConfig

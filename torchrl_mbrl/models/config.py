@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from torchrl_mbrl.config import Config, option
+from torchrl_mbrl._common.config import Config, option
 
 __all__ = ["EnsembleConfig"]
 

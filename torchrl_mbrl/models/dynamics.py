@@ -22,9 +22,9 @@ from typing import TYPE_CHECKING, Any, ClassVar
 import torch
 from torch import Tensor, nn
 
-from torchrl_mbrl.checks import NonFiniteError
-from torchrl_mbrl.config import spawn_seeds
-from torchrl_mbrl.io import load_checkpoint, save_checkpoint
+from torchrl_mbrl._common.config import spawn_seeds
+from torchrl_mbrl._common.nonfinite import NonFiniteError
+from torchrl_mbrl._common.serialization import load_checkpoint, save_checkpoint
 from torchrl_mbrl.models.config import EnsembleConfig
 from torchrl_mbrl.models.ensemble import GaussianEnsemble
 from torchrl_mbrl.models.training import EnsembleTrainer, FitReport, check_finite
@@ -559,7 +559,7 @@ class DynamicsModel(nn.Module):
         """Write the weights, normalisation, elites and constructor arguments to ``path``.
 
         The file holds only tensors and plain containers, written atomically with
-        :func:`torchrl_mbrl.io.save_checkpoint`; :meth:`load` reads it with
+        :func:`torchrl_mbrl._common.serialization.save_checkpoint`; :meth:`load` reads it with
         ``torch.load(..., weights_only=True)``, so it never runs code. The task is stored
         by its env id: :meth:`load` needs ``task=`` for a model built with one.
 

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor
 
-from torchrl_mbrl.checks import NonFiniteError
+from torchrl_mbrl._common.nonfinite import NonFiniteError
 from torchrl_mbrl.models.metrics import calibration
 
 if TYPE_CHECKING:
@@ -81,7 +81,8 @@ class FitReport:
 
 
 def check_finite(name: str, x: Tensor) -> None:
-    """Raise :class:`~torchrl_mbrl.checks.NonFiniteError` (a ``ValueError``) naming ``name``
+    """Raise :class:`~torchrl_mbrl._common.nonfinite.NonFiniteError` (a ``ValueError``) naming
+    ``name``
     when ``x`` holds NaN or inf."""
     if not torch.isfinite(x).all():
         bad = (~torch.isfinite(x)).reshape(x.shape[0], -1).any(-1).nonzero().flatten()

@@ -21,7 +21,7 @@ import gpytorch
 import torch
 from torch import Tensor, nn
 
-from torchrl_mbrl.checks import NonFiniteError
+from torchrl_mbrl._common.nonfinite import NonFiniteError
 from torchrl_mbrl.pilco.moments import se_kernel, se_moment_match
 
 __all__ = ["GPDynamics", "GPFitReport", "GPNumericalError"]

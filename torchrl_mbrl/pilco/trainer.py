@@ -37,11 +37,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from torchrl_mbrl.checks import NonFiniteError, OnNonFinite, check_transition
-from torchrl_mbrl.config import Config, option, spawn_seeds
-from torchrl_mbrl.experiment import RunDirMixin, train_cli
-from torchrl_mbrl.io import load_checkpoint, save_checkpoint
-from torchrl_mbrl.lenses import (
+from torchrl_mbrl._common.config import Config, option, spawn_seeds
+from torchrl_mbrl._common.nonfinite import NonFiniteError, OnNonFinite, check_transition
+from torchrl_mbrl._common.serialization import load_checkpoint, save_checkpoint
+from torchrl_mbrl.diagnostics.lenses import (
     OPEN_LOOP_HORIZONS,
     decision_metrics,
     fidelity_metrics,
@@ -53,6 +52,7 @@ from torchrl_mbrl.pilco.controllers import LinearController, RBFController
 from torchrl_mbrl.pilco.gp import GPDynamics
 from torchrl_mbrl.pilco.propagation import augment_angles, augmented_input_indices, propagate
 from torchrl_mbrl.pilco.setups import PILCOSetup, get_setup
+from torchrl_mbrl.runs.run_dir import RunDirMixin, train_cli
 
 __all__ = ["PILCO", "PILCOConfig", "cli_main"]
 
@@ -151,7 +151,7 @@ class PILCO(RunDirMixin):
             ``PILCOConfig.for_env(env_id)``: the id's preset, else the defaults).
 
     Keyword Args:
-        seed (int, optional): the run's seed; :func:`~torchrl_mbrl.config.spawn_seeds`
+        seed (int, optional): the run's seed; :func:`~torchrl_mbrl._common.config.spawn_seeds`
             derives independent streams from it for the env's resets, the action space, the
             random rollouts' actions, the controller's initial parameters, the GP's subset
             draws and the optimiser restarts. The same seed gives the same run on CPU.
@@ -169,7 +169,8 @@ class PILCO(RunDirMixin):
             module again (``PILCO.load(path, controller=MyController(...))``).
 
     A real step whose *raw* observation (before any angle conversion), action or reward is
-    NaN/inf stops the run with a :class:`~torchrl_mbrl.checks.NonFiniteError` naming the env
+    NaN/inf stops the run with a :class:`~torchrl_mbrl._common.nonfinite.NonFiniteError` naming the
+    env
     id, the env step and the field (``on_nonfinite="raise"``), or ends the rollout at the last
     good state and counts it in the row's ``nonfinite_dropped`` (``"drop"``). A non-finite
     reset observation always raises.
@@ -640,7 +641,7 @@ class PILCO(RunDirMixin):
             ``gp_test_rmse_ratio`` and ``gp_test_nll`` on the trial's new data),
             ``fit_seconds``, ``opt_seconds``, ``wall_time_s`` and ``cpu_time_s``; the PILCO
             trials also carry the three lenses' keys (:meth:`trial_lenses`,
-            :mod:`torchrl_mbrl.lenses`), all but ``fidelity/holdout_*``.
+            :mod:`torchrl_mbrl.diagnostics.lenses`), all but ``fidelity/holdout_*``.
         """
         n = self.config.trials if num_trials is None else int(num_trials)
         stop = self.config.stop_on_success if stop_on_success is None else bool(stop_on_success)
@@ -733,7 +734,8 @@ class PILCO(RunDirMixin):
         controller, the rows, the counters and every generator state (the env's
         ``np_random`` and action space, the random actions, the GP's subset draws, the
         restarts). Arrays are stored as tensors and the rest as plain containers, written
-        atomically with :func:`torchrl_mbrl.io.save_checkpoint`, so :meth:`load` reads the
+        atomically with :func:`torchrl_mbrl._common.serialization.save_checkpoint`, so :meth:`load`
+        reads the
         file with ``torch.load(..., weights_only=True)`` and a failing write keeps the
         previous file.
         """

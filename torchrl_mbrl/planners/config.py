@@ -7,7 +7,7 @@ from typing import Any, Literal
 
 import torch
 
-from torchrl_mbrl.config import Config, option
+from torchrl_mbrl._common.config import Config, option
 
 __all__ = ["PlannerConfig"]
 

@@ -18,7 +18,7 @@ from torchrl.envs import Compose, TransformedEnv
 from torchrl.envs.utils import step_mdp
 from torchrl.modules.planners import MPCPlannerBase
 
-from torchrl_mbrl.checks import NonFiniteError
+from torchrl_mbrl._common.nonfinite import NonFiniteError
 from torchrl_mbrl.models.dynamics import PROPAGATIONS
 from torchrl_mbrl.planners.config import PlannerConfig
 from torchrl_mbrl.planners.objectives import ParticleObjective, sanitize_scores
@@ -109,7 +109,7 @@ class PETSPlanner(MPCPlannerBase):
     a planning problem, it did not help: ``examples/benchmarks/results/pets_returns.md``.)
     Non-finite returns rank last; the emitted action is always finite and inside the bounds.
     When *every* candidate of a batch row scores non-finite (e.g. a model with NaN weights),
-    the planner raises :class:`~torchrl_mbrl.checks.NonFiniteError`, or, with
+    the planner raises :class:`~torchrl_mbrl._common.nonfinite.NonFiniteError`, or, with
     ``on_nonfinite="previous_plan"``, warns and executes the previous plan shifted one step
     (the centre of the bounds if there is none).
 
@@ -673,7 +673,7 @@ class PETSPlanner(MPCPlannerBase):
         What the planner believed about the plan it executed: the decision lens compares
         :attr:`PlanEvaluation.first_reward` (the predicted reward of the executed action)
         with the real reward, and the particle states with the model's training support
-        (:mod:`torchrl_mbrl.lenses`). The particles are propagated as in planning (same
+        (:mod:`torchrl_mbrl.diagnostics.lenses`). The particles are propagated as in planning (same
         propagation, the same even split over the elite members) but draw from
         ``generator``: pass a generator of your own and the planner's, the model env's and
         the model's streams do not move, so evaluating leaves the run unchanged. The

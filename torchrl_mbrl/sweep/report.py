@@ -233,7 +233,7 @@ def plot_curves(trials: Sequence[tuple[TrialSpec, list[dict[str, Any]]]],
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from torchrl_mbrl.experiment import save_figure
+    from torchrl_mbrl.runs.run_dir import save_figure
 
     groups = _groups(trials)
     envs = list(dict.fromkeys(g[1] for g in groups))
@@ -305,7 +305,7 @@ def _anchor_rows(anchors: Sequence[Anchor],
 
 def write_report(sweep_dir: str | os.PathLike[str]) -> dict[str, Path]:
     """Write ``summary.csv``, ``report.md`` and ``curves.png`` into the sweep directory."""
-    from torchrl_mbrl.io import atomic_open, atomic_write
+    from torchrl_mbrl._common.serialization import atomic_open, atomic_write
 
     sweep_dir = Path(sweep_dir)
     meta, trials = load_sweep(sweep_dir)
@@ -422,10 +422,10 @@ def report_cli(argv: Sequence[str] | None = None) -> int:
         return 0
     if (path / "progress.json").exists():
         try:
-            from torchrl_mbrl.lens_report import report_run
+            from torchrl_mbrl.diagnostics.report import report_run
         except ImportError:
-            print(f"{path} is a run directory; its per-run report (torchrl_mbrl.lens_report) "
-                  "is not available in this version.")
+            print(f"{path} is a run directory; its per-run report "
+                  "(torchrl_mbrl.diagnostics.report) is not available in this version.")
             return 2
         result = report_run(path)
         if result is not None:

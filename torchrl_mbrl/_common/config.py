@@ -21,6 +21,8 @@ from typing import Any, ClassVar, Literal, TypeVar
 
 import numpy as np
 
+from torchrl_mbrl._common.plain import to_plain
+
 __all__ = ["Config", "option", "spawn_seeds"]
 
 C = TypeVar("C", bound="Config")
@@ -235,7 +237,7 @@ class Config:
         out: dict[str, Any] = {}
         for f, _ in self._fields():
             value = getattr(self, f.name)
-            out[f.name] = value.to_dict() if isinstance(value, Config) else _plain(value)
+            out[f.name] = value.to_dict() if isinstance(value, Config) else to_plain(value)
         return out
 
     def flat(self) -> dict[str, Any]:
@@ -312,16 +314,6 @@ def _nullable(tp: type) -> Any:
 
     parse.__name__ = tp.__name__
     return parse
-
-
-def _plain(value: Any) -> Any:
-    if isinstance(value, tuple):
-        return [_plain(v) for v in value]
-    if isinstance(value, list):
-        return [_plain(v) for v in value]
-    if isinstance(value, Mapping):
-        return {str(k): _plain(v) for k, v in value.items()}
-    return value
 
 
 def spawn_seeds(seed: int | None, names: Sequence[str]) -> dict[str, int | None]:

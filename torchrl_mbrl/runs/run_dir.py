@@ -6,7 +6,6 @@ import argparse
 import csv
 import io
 import json
-import math
 import os
 import time
 import warnings
@@ -16,6 +15,7 @@ from typing import Any, ClassVar
 
 from tqdm.auto import tqdm
 
+from torchrl_mbrl._common.plain import to_plain
 from torchrl_mbrl._common.serialization import atomic_open, atomic_write, check_writable
 
 __all__ = [
@@ -26,20 +26,6 @@ __all__ = [
     "save_figure",
     "train_cli",
 ]
-
-
-def _jsonable(value: Any) -> Any:
-    if hasattr(value, "item") and getattr(value, "ndim", 1) == 0:
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, Mapping):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (str, int, float, bool)) or value is None:
-        return value
-    return str(value)
 
 
 class RunLogger:
@@ -92,7 +78,8 @@ class RunLogger:
         self.x_key, self.y_key, self.title = x_key, y_key, title
         self._start = time.perf_counter()
         if config is not None:
-            atomic_write(self.out_dir / "config.json", json.dumps(_jsonable(config), indent=2))
+            text = json.dumps(to_plain(config, leaves="json"), indent=2)
+            atomic_write(self.out_dir / "config.json", text)
         if rows is not None:
             self.rows = [dict(r) for r in rows]
             if self.rows and isinstance(self.rows[-1].get("wall_time_s"), (int, float)):
@@ -105,7 +92,8 @@ class RunLogger:
 
     def write_json(self, name: str, value: Any) -> Path:
         """Write ``value`` as ``name`` (e.g. ``"summary.json"``) in the run dir, atomically."""
-        return atomic_write(self.out_dir / name, json.dumps(_jsonable(value), indent=2))
+        text = json.dumps(to_plain(value, leaves="json"), indent=2)
+        return atomic_write(self.out_dir / name, text)
 
     @property
     def csv_path(self) -> Path:
@@ -121,7 +109,7 @@ class RunLogger:
 
     def log(self, row: Mapping[str, Any]) -> None:
         """Append ``row`` (adds ``wall_time_s``) and rewrite the CSV and JSON files."""
-        row = {k: _jsonable(v) for k, v in row.items()}
+        row = {k: to_plain(v, leaves="json") for k, v in row.items()}
         row.setdefault("wall_time_s", round(time.perf_counter() - self._start, 3))
         self.rows.append(row)
         self._write_rows()
@@ -262,7 +250,7 @@ class RunDirMixin:
             logger.log(row)
             logger.plot(**plot_kwargs)
             return self.history[-1]
-        row = {k: _jsonable(v) for k, v in row.items()}
+        row = {k: to_plain(v, leaves="json") for k, v in row.items()}
         self.history.append(row)
         return row
 

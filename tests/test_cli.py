@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
+import importlib
 import json
 
 import pytest
@@ -93,3 +95,59 @@ def test_bad_flags_exit_with_usage(capsys):
         cli_main(["--optimizer", "adam"])
     assert err.value.code == 2
     assert "invalid choice" in capsys.readouterr().err
+
+
+# --- the one algorithm registry, read by `mbrl train` and the sweep --------------------------
+def test_registry_is_the_cli_and_the_sweep_table() -> None:
+    from torchrl_mbrl import registry, sweep
+    from torchrl_mbrl.sweep import spec
+
+    assert sweep.ALGORITHMS is registry.ALGORITHMS is spec.ALGORITHMS
+    assert list(registry.ALGORITHMS) == ["pets", "pilco", "mbpo", "sac"]
+    assert sorted(registry.train_commands()) == ["mbpo", "pets", "pilco"]
+    for name, algo in registry.ALGORITHMS.items():
+        assert algo.name == name
+        config_cls, agent_cls = algo.config_cls(), algo.agent_cls()
+        assert config_cls.algo == ("mbpo" if name == "sac" else name)
+        assert algo.budget_field in config_cls.leaf_paths()
+        assert algo.checkpoint_name() == agent_cls.checkpoint_name
+        if algo.cli is not None:
+            assert callable(importlib.import_module(algo.cli).cli_main)
+    sac = registry.get("sac").make_config("InvertedPendulum-v5", {"steps": 7})
+    assert sac.model_based is False and sac.steps == 7
+    with pytest.raises(TypeError, match="multiple values"):  # a sweep cannot undo progress=False
+        registry.get("pets").make_config("Pendulum-v1", {"progress": True}, progress=False)
+    with pytest.raises(ValueError, match="choose one of pets, pilco, mbpo, sac"):
+        registry.get("ppo")
+
+
+def test_registry_builds_resumes_and_learns_through_the_agent_protocol(tmp_path) -> None:
+    from torchrl_mbrl import registry
+    from torchrl_mbrl.runs.agent import Agent
+
+    algo = registry.get("pilco")
+    config = algo.make_config("Pendulum-v1", {"trials": 1, "num_basis": 5, "opt_iters": 2,
+                                              "horizon": 10, "gp_kwargs": {"fit_iters": 10}},
+                              progress=False)
+    agent = algo.build("Pendulum-v1", config, seed=0, device="cpu", out_dir=tmp_path / "run")
+    assert isinstance(agent, Agent) and algo.learn_unit(agent) == 1
+    agent = algo.learn(agent, 1)
+    agent.write_checkpoint()
+    loaded = algo.resume(tmp_path / "run", device="cpu", progress=False)
+    assert isinstance(loaded, Agent)
+    assert loaded.budget_done == agent.budget_done and loaded.history == agent.history
+
+
+def test_train_cli_refuses_a_build_that_is_not_an_agent(tmp_path) -> None:
+    from torchrl_mbrl._common.config import Config, option
+    from torchrl_mbrl.runs.run_dir import train_cli
+
+    @dataclasses.dataclass
+    class Cfg(Config):
+        episodes: int = option(1, help="episodes")
+
+    with pytest.raises(TypeError, match="build returned a object, not an Agent: it lacks "
+                                        "algo_name, budget_done"):
+        train_cli(["--out", str(tmp_path)], prog="x", description="x", config_cls=Cfg,
+                  default_env="E-v0", budget_field="episodes",
+                  build=lambda args, cfg, out: object(), resume=lambda args, run_dir: None)

@@ -11,6 +11,7 @@ import pytest
 
 PACKAGES = [
     "torchrl_mbrl",
+    "torchrl_mbrl.runs",
     "torchrl_mbrl.envs",
     "torchrl_mbrl.models",
     "torchrl_mbrl.planners",
@@ -71,10 +72,11 @@ def test_unknown_name_raises_attribute_error(package: str) -> None:
     assert not hasattr(module, "NoSuchThing")
 
 
-def test_torchrl_mbrl_imports_sb3_mbrl_only_in_the_cli() -> None:
+def test_torchrl_mbrl_imports_sb3_mbrl_only_in_the_registry() -> None:
     # DESIGN.md's layering: sb3_mbrl builds on torchrl_mbrl, never the other way round; the
-    # `mbrl` CLI (and the sweep's trainables, through the same table of dotted names) reach
-    # MBPO by name at run time. Any import statement, at module level or inside a function.
+    # `mbrl` CLI and the sweep's trainables reach MBPO through the one algorithm registry,
+    # which names it as a string and imports it at run time. Any import statement, at module
+    # level or inside a function.
     import ast
     from pathlib import Path
 
@@ -83,7 +85,7 @@ def test_torchrl_mbrl_imports_sb3_mbrl_only_in_the_cli() -> None:
     root = Path(torchrl_mbrl.__file__).parent
     offenders = []
     for path in sorted(root.rglob("*.py")):
-        if path == root / "cli.py":
+        if path == root / "registry.py":
             continue
         for node in ast.walk(ast.parse(path.read_text(), str(path))):
             names = ([a.name for a in node.names] if isinstance(node, ast.Import)

@@ -1,8 +1,8 @@
 """The ``mbrl`` console script: ``mbrl train {pets,mbpo,pilco} [options]``, ``mbrl sweep``
 (Ray Tune sweeps, :mod:`torchrl_mbrl.sweep`) and ``mbrl report SWEEP_DIR | RUN_DIR``.
 
-Each algorithm owns its options; this module only dispatches (it is the one module of
-``torchrl_mbrl`` that may import ``sb3_mbrl``).
+Each algorithm owns its options; this module only dispatches, through the one algorithm
+registry (:mod:`torchrl_mbrl.registry`, which reaches ``sb3_mbrl`` by name).
 """
 
 from __future__ import annotations
@@ -12,14 +12,9 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-__all__ = ["main"]
+from torchrl_mbrl import registry
 
-# algorithm -> module exposing ``cli_main(argv: list[str]) -> int``
-_ALGORITHMS = {
-    "pets": "torchrl_mbrl.pets",
-    "mbpo": "sb3_mbrl.mbpo",
-    "pilco": "torchrl_mbrl.pilco.trainer",
-}
+__all__ = ["main"]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -30,14 +25,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     sub = parser.add_subparsers(dest="command", required=True)
     train = sub.add_parser("train", help="train an agent; `mbrl train ALGO --help` for options")
-    train.add_argument("algorithm", choices=sorted(_ALGORITHMS))
+    commands = registry.train_commands()
+    train.add_argument("algorithm", choices=sorted(commands))
     sub.add_parser("sweep", add_help=False,
                    help="seeds x envs x settings on Ray Tune; `mbrl sweep --help` for options")
     sub.add_parser("report", add_help=False,
                    help="report of a sweep directory (CIs over seeds) or of one run directory")
-    if len(argv) >= 2 and argv[0] == "train" and argv[1] in _ALGORITHMS:
-        module = importlib.import_module(_ALGORITHMS[argv[1]])
-        return int(module.cli_main(argv[2:]) or 0)
+    if len(argv) >= 2 and argv[0] == "train" and argv[1] in commands:
+        return commands[argv[1]].cli_main(argv[2:])
     if argv and argv[0] in ("sweep", "report"):
         sweep = importlib.import_module("torchrl_mbrl.sweep")
         cli = sweep.sweep_cli if argv[0] == "sweep" else sweep.report_cli

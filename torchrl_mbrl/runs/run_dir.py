@@ -17,6 +17,7 @@ from tqdm.auto import tqdm
 
 from torchrl_mbrl._common.plain import to_plain
 from torchrl_mbrl._common.serialization import atomic_open, atomic_write, check_writable
+from torchrl_mbrl.runs.agent import Agent, require_agent
 
 __all__ = [
     "RunDirMixin",
@@ -330,11 +331,11 @@ def train_cli(
     config_cls: Any,
     default_env: str,
     budget_field: str,
-    build: Callable[[argparse.Namespace, Any, Path], Any],
-    resume: Callable[[argparse.Namespace, Path], Any],
-    learn: Callable[[Any, int], Any] | None = None,
+    build: Callable[[argparse.Namespace, Any, Path], Agent],
+    resume: Callable[[argparse.Namespace, Path], Agent],
+    learn: Callable[[Agent, int], Agent] | None = None,
     extra_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
-    report: Callable[[Any], None] | None = None,
+    report: Callable[[Agent], None] | None = None,
 ) -> int:
     """The ``mbrl train ALGO`` driver shared by the three algorithms; returns the exit code.
 
@@ -354,7 +355,8 @@ def train_cli(
         config_cls: the algorithm's :class:`~torchrl_mbrl._common.config.Config` subclass.
         default_env (str): ``--env``'s default.
         budget_field (str): the config field ``learn(n)`` counts (e.g. ``"episodes"``).
-        build: ``(args, config, out_dir) -> agent`` writing to ``out_dir``.
+        build: ``(args, config, out_dir) -> agent`` writing to ``out_dir`` (an
+            :class:`~torchrl_mbrl.runs.agent.Agent`; anything else raises ``TypeError``).
         resume: ``(args, run_dir) -> agent`` loaded from the run directory's checkpoint.
         learn: ``(agent, n) -> agent`` (default ``agent.learn(n)``).
         extra_arguments: adds algorithm-only flags to the parser.
@@ -388,7 +390,7 @@ def train_cli(
                 + ", ".join(["--" + k.replace("_", "-") for k in given + others])
             )
         run_dir = Path(args.resume)
-        agent = resume(args, run_dir)
+        agent = require_agent(resume(args, run_dir), "resume")
         total = overrides.get(budget_field, getattr(agent.config, budget_field))
         out = run_dir
     else:
@@ -397,7 +399,7 @@ def train_cli(
         args.seed = 0 if args.seed is None else args.seed
         config = config_cls.for_env(env).replace(**overrides)
         out = Path(args.out) if args.out else default_run_dir(config_cls.algo, env, args.seed)
-        agent = build(args, config, out)
+        agent = require_agent(build(args, config, out), "build")
         total = getattr(config, budget_field)
     left = int(total) - int(agent.budget_done)
     if left > 0:

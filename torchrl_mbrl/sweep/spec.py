@@ -11,13 +11,15 @@ from __future__ import annotations
 
 import ast
 import dataclasses
-import importlib
 import itertools
 import json
 import sys
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
+
+from torchrl_mbrl import registry
+from torchrl_mbrl.registry import ALGORITHMS
 
 __all__ = [
     "ALGORITHMS",
@@ -34,55 +36,8 @@ __all__ = [
 SUITES_DIR = Path(__file__).with_name("suites")
 
 
-@dataclasses.dataclass(frozen=True)
-class AlgoSpec:
-    """How the sweep drives one trainer through its own config / resume API.
-
-    Attributes:
-        name: the sweep's algorithm name (``"sac"`` is MBPO's SAC baseline:
-            ``MBPOConfig(model_based=False)``, same config, rows and run directory).
-        module: the module with the agent and config classes.
-        agent: the agent class name; config: its config class name.
-        budget_field: the config field ``learn(n)`` counts.
-        budget_key: the row key the report uses as the algorithm's budget axis
-            (``"planned_episode"`` is derived: the count of non-random PETS episodes).
-    """
-
-    name: str
-    module: str
-    agent: str
-    config: str
-    budget_field: str
-    budget_key: str
-    overrides: tuple[tuple[str, Any], ...] = ()
-
-    def config_cls(self) -> Any:
-        return getattr(importlib.import_module(self.module), self.config)
-
-    def agent_cls(self) -> Any:
-        return getattr(importlib.import_module(self.module), self.agent)
-
-    def make_config(self, env_id: str, overrides: Mapping[str, Any]) -> Any:
-        """``XConfig.for_env(env_id).replace(**overrides)`` (unknown names raise)."""
-        return self.config_cls().for_env(env_id).replace(**dict(self.overrides), **overrides)
-
-
-ALGORITHMS: dict[str, AlgoSpec] = {
-    "pets": AlgoSpec("pets", "torchrl_mbrl.pets", "PETS", "PETSConfig", "episodes",
-                     "planned_episode", (("progress", False),)),
-    "pilco": AlgoSpec("pilco", "torchrl_mbrl.pilco.trainer", "PILCO", "PILCOConfig", "trials",
-                      "trial", (("progress", False),)),
-    "mbpo": AlgoSpec("mbpo", "sb3_mbrl.mbpo", "MBPO", "MBPOConfig", "steps", "env_steps",
-                     (("progress", False),)),
-    "sac": AlgoSpec("sac", "sb3_mbrl.mbpo", "MBPO", "MBPOConfig", "steps", "env_steps",
-                    (("progress", False), ("model_based", False))),
-}
-
-
-def _algo(name: str) -> AlgoSpec:
-    if name not in ALGORITHMS:
-        raise ValueError(f"unknown algorithm {name!r}; choose one of {', '.join(ALGORITHMS)}.")
-    return ALGORITHMS[name]
+# the trials' own settings, applied to every trial's config (a suite cannot override them)
+TRIAL_SETTINGS: dict[str, Any] = {"progress": False}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -200,8 +155,9 @@ class TrialSpec:
                 ``epoch_length``: its trainer logs one evaluation row per epoch, so the trial
                 would end without a result.
         """
-        config = _algo(self.algo).make_config(self.env, dict(self.overrides))
-        if self.algo in ("mbpo", "sac") and config.steps_below_one_epoch:
+        algo = registry.get(self.algo)
+        config = algo.make_config(self.env, dict(self.overrides), **TRIAL_SETTINGS)
+        if algo.sb3 and config.steps_below_one_epoch:
             raise ValueError(
                 f"{self.algo} on {self.env}: steps={config.steps} is less than one epoch "
                 f"(epoch_length={config.epoch_length}), so the trial would log no evaluation "
@@ -318,7 +274,7 @@ def expand_trials(
     names = list(grid)
     trials = []
     for algo, env in itertools.product(algos, envs):
-        _algo(algo)
+        registry.get(algo)
         for point in itertools.product(*(grid[n] for n in names)):
             setting = dict(zip(names, point))
             for seed in seeds:

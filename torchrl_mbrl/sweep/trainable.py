@@ -1,12 +1,13 @@
 """The Tune function trainable: one trial = one run of an existing trainer.
 
-The trial builds the agent with the trainer's own API (``XConfig.for_env(env).replace(...)``,
-``Algo(env, config, seed=, device=, out_dir=)``), writes its normal run directory under
-``<sweep>/runs/<trial_id>``, learns one unit at a time (a planned episode, a PILCO trial, an
-MBPO epoch), reports each new row with ``tune.report`` and attaches the trainer's own
-checkpoint file. A restarted trial (``tune.get_checkpoint()``) puts that file back into the
-run directory and resumes with ``Algo.load(run_dir)``, which rewrites ``progress.csv`` with
-exactly the checkpoint's rows: no row is lost or duplicated.
+The trial builds the agent through the registry (:mod:`torchrl_mbrl.registry`: the trainer's
+own ``XConfig.for_env(env).replace(...)`` and constructor, as ``mbrl train`` does), writes its
+normal run directory under ``<sweep>/runs/<trial_id>``, learns one unit at a time (a planned
+episode, a PILCO trial, an MBPO epoch), reports each new row with ``tune.report`` and
+attaches the trainer's own checkpoint file. A restarted trial (``tune.get_checkpoint()``) puts
+that file back into the run directory and resumes it with the registry's ``resume``
+(``Algo.load(run_dir)``), which rewrites ``progress.csv`` with exactly the checkpoint's rows:
+no row is lost or duplicated.
 """
 
 from __future__ import annotations
@@ -20,7 +21,9 @@ from pathlib import Path
 from typing import Any
 
 import torchrl_mbrl
-from torchrl_mbrl.sweep.spec import ALGORITHMS, TrialSpec
+from torchrl_mbrl import registry
+from torchrl_mbrl.runs.agent import Agent
+from torchrl_mbrl.sweep.spec import TRIAL_SETTINGS, TrialSpec
 
 __all__ = ["FAIL_ONCE_ENV", "learn_unit", "train_trial"]
 
@@ -32,28 +35,9 @@ FAIL_ONCE_ENV = "TORCHRL_MBRL_SWEEP_FAIL_ONCE"
 TRIAL_FILE = "trial.json"
 
 
-def learn_unit(spec: TrialSpec, agent: Any) -> int:
+def learn_unit(spec: TrialSpec, agent: Agent) -> int:
     """The budget one report covers: 1 episode / trial, or one MBPO epoch of env steps."""
-    if spec.algo in ("mbpo", "sac"):
-        return int(agent.config.epoch_length)
-    return 1
-
-
-def _build(spec: TrialSpec, run_dir: Path, device: str) -> Any:
-    algo = ALGORITHMS[spec.algo]
-    config = spec.config()
-    cls = algo.agent_cls()
-    if spec.algo in ("mbpo", "sac"):
-        return cls(config.policy, spec.env, config=config, seed=spec.seed, device=device,
-                   out_dir=run_dir)
-    return cls(spec.env, config, seed=spec.seed, device=device, out_dir=run_dir)
-
-
-def _resume(spec: TrialSpec, run_dir: Path, device: str) -> Any:
-    cls = ALGORITHMS[spec.algo].agent_cls()
-    if spec.algo in ("mbpo", "sac"):
-        return cls.load(run_dir, device=device)
-    return cls.load(run_dir, device=device, progress=False)
+    return registry.get(spec.algo).learn_unit(agent)
 
 
 def _metrics(row: Mapping[str, Any], spec: TrialSpec, budget_done: int,
@@ -68,12 +52,6 @@ def _metrics(row: Mapping[str, Any], spec: TrialSpec, budget_done: int,
     out.update(budget_done=budget_done, restored_at=restored_at, run=spec.trial_id,
                algo=spec.algo, env=spec.env, seed=spec.seed, setting=spec.setting)
     return out
-
-
-def _learn(agent: Any, spec: TrialSpec, n: int) -> Any:
-    if spec.algo in ("mbpo", "sac"):
-        return agent.learn(n, progress_bar=False)
-    return agent.learn(n)
 
 
 def train_trial(config: Mapping[str, Any]) -> None:
@@ -98,24 +76,25 @@ def train_trial(config: Mapping[str, Any]) -> None:
     info = {**spec.to_dict(), "code": str(Path(torchrl_mbrl.__file__).parent),
             "torch_threads": threads, "device": device}
     (run_dir / TRIAL_FILE).write_text(json.dumps(info, indent=2))
-    algo = ALGORITHMS[spec.algo]
-    checkpoint_name = algo.agent_cls().checkpoint_name
+    algo = registry.get(spec.algo)
+    checkpoint_name = algo.checkpoint_name()
 
     restored = tune.get_checkpoint()
     restored_at = -1
     if restored is not None:
         with restored.as_directory() as ckpt_dir:
             shutil.copyfile(Path(ckpt_dir) / checkpoint_name, run_dir / checkpoint_name)
-        agent = _resume(spec, run_dir, device)
+        agent = algo.resume(run_dir, device=device, **TRIAL_SETTINGS)
         restored_at = int(agent.budget_done)
     else:
-        agent = _build(spec, run_dir, device)
+        agent = algo.build(spec.env, spec.config(), seed=spec.seed, device=device,
+                           out_dir=run_dir)
     total = int(getattr(agent.config, algo.budget_field))
-    unit = learn_unit(spec, agent)
+    unit = algo.learn_unit(agent)
     fail_marker = opts.get("fail_once")
     while agent.budget_done < total:
         before, seen = agent.budget_done, len(agent.history)
-        agent = _learn(agent, spec, min(unit, total - before))
+        agent = algo.learn(agent, min(unit, total - before))
         new_rows = agent.history[seen:]
         if agent.budget_done == before and not new_rows:
             break  # the trainer ended the run itself (e.g. PILCO's stop_on_success)

@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING
 import gymnasium as _gym
 
 from torchrl_mbrl._common.lazy import lazy_exports
+from torchrl_mbrl.envs.cartpole_swingup import ENV_ID as _SWINGUP_ID
 
 if TYPE_CHECKING:
     from torchrl_mbrl.envs.tasks import Task, get_task, register_task
@@ -19,9 +20,9 @@ if TYPE_CHECKING:
 
 __version__ = "0.1.0"
 
-if "mbrl/CartPoleSwingUp-v0" not in _gym.registry:
+if _SWINGUP_ID not in _gym.registry:
     _gym.register(
-        id="mbrl/CartPoleSwingUp-v0",
+        id=_SWINGUP_ID,
         entry_point="torchrl_mbrl.envs.cartpole_swingup:CartPoleSwingUpEnv",
         max_episode_steps=40,
     )

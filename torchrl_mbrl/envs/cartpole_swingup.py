@@ -70,7 +70,12 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["CartPoleSwingUpEnv"]
+__all__ = ["DEFAULT_ENV", "ENV_ID", "CartPoleSwingUpEnv"]
+
+#: The swing-up's gymnasium id (registered when ``torchrl_mbrl`` is imported).
+ENV_ID = "mbrl/CartPoleSwingUp-v0"
+#: The default env of PETS and PILCO (``PETS()``/``PILCO()`` and ``mbrl train pets|pilco``).
+DEFAULT_ENV = ENV_ID
 
 
 class CartPoleSwingUpEnv(gym.Env[np.ndarray, np.ndarray]):

@@ -20,7 +20,7 @@ from typing import Any
 
 import torch
 
-__all__ = ["Task", "get_task", "list_tasks", "register_task"]
+__all__ = ["Task", "find_task", "get_task", "list_tasks", "register_task"]
 
 RewardFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -197,6 +197,19 @@ def get_task(env_id: str) -> Task:
             "build a torchrl_mbrl.envs.Task(env_id, obs_dim, action_dim, reward_fn, "
             "termination_fn=...) and call torchrl_mbrl.envs.register_task(env_id, task)."
         ) from None
+
+
+def find_task(env_id: str) -> Task | None:
+    """The registered :class:`Task` of ``env_id``, or ``None`` (where :func:`get_task` raises).
+
+    Examples:
+        >>> find_task("Pendulum-v1").env_id
+        'Pendulum-v1'
+        >>> find_task("NoSuchEnv-v0") is None
+        True
+    """
+    _load_builtin_tasks()
+    return _REGISTRY.get(env_id)
 
 
 def list_tasks() -> list[str]:

@@ -7,8 +7,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["FlattenGoalObservation", "SeedOnFirstReset", "make_env"]
+__all__ = ["GOAL_KEYS", "FlattenGoalObservation", "SeedOnFirstReset", "make_env"]
 
+#: The keys of a goal env's ``Dict`` observation, in the order :func:`make_env` flattens them.
 GOAL_KEYS = ("observation", "achieved_goal", "desired_goal")
 
 
@@ -110,12 +111,11 @@ def make_env(env_id: str, seed: int | None = None, **kwargs: Any) -> gym.Env:
         >>> obs.shape
         (16,)
     """
-    from torchrl_mbrl.envs.tasks import _REGISTRY, _load_builtin_tasks
+    from torchrl_mbrl.envs.tasks import find_task
 
     if env_id.startswith(("Fetch", "PointMaze", "AntMaze", "Hand", "Adroit", "FrankaKitchen")):
         _register_robotics()
-    _load_builtin_tasks()
-    task = _REGISTRY.get(env_id)
+    task = find_task(env_id)
     make_kwargs = dict(task.make_kwargs) if task is not None else {}
     make_kwargs.update(kwargs)
     env = gym.make(env_id, **make_kwargs)

@@ -6,7 +6,6 @@ import argparse
 import csv
 import io
 import json
-import math
 import os
 import time
 import warnings
@@ -16,7 +15,9 @@ from typing import Any, ClassVar
 
 from tqdm.auto import tqdm
 
+from torchrl_mbrl._common.plain import to_plain
 from torchrl_mbrl._common.serialization import atomic_open, atomic_write, check_writable
+from torchrl_mbrl.runs.agent import Agent, require_agent
 
 __all__ = [
     "RunDirMixin",
@@ -26,20 +27,6 @@ __all__ = [
     "save_figure",
     "train_cli",
 ]
-
-
-def _jsonable(value: Any) -> Any:
-    if hasattr(value, "item") and getattr(value, "ndim", 1) == 0:
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, Mapping):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (str, int, float, bool)) or value is None:
-        return value
-    return str(value)
 
 
 class RunLogger:
@@ -92,7 +79,8 @@ class RunLogger:
         self.x_key, self.y_key, self.title = x_key, y_key, title
         self._start = time.perf_counter()
         if config is not None:
-            atomic_write(self.out_dir / "config.json", json.dumps(_jsonable(config), indent=2))
+            text = json.dumps(to_plain(config, leaves="json"), indent=2)
+            atomic_write(self.out_dir / "config.json", text)
         if rows is not None:
             self.rows = [dict(r) for r in rows]
             if self.rows and isinstance(self.rows[-1].get("wall_time_s"), (int, float)):
@@ -105,7 +93,8 @@ class RunLogger:
 
     def write_json(self, name: str, value: Any) -> Path:
         """Write ``value`` as ``name`` (e.g. ``"summary.json"``) in the run dir, atomically."""
-        return atomic_write(self.out_dir / name, json.dumps(_jsonable(value), indent=2))
+        text = json.dumps(to_plain(value, leaves="json"), indent=2)
+        return atomic_write(self.out_dir / name, text)
 
     @property
     def csv_path(self) -> Path:
@@ -121,7 +110,7 @@ class RunLogger:
 
     def log(self, row: Mapping[str, Any]) -> None:
         """Append ``row`` (adds ``wall_time_s``) and rewrite the CSV and JSON files."""
-        row = {k: _jsonable(v) for k, v in row.items()}
+        row = {k: to_plain(v, leaves="json") for k, v in row.items()}
         row.setdefault("wall_time_s", round(time.perf_counter() - self._start, 3))
         self.rows.append(row)
         self._write_rows()
@@ -262,7 +251,7 @@ class RunDirMixin:
             logger.log(row)
             logger.plot(**plot_kwargs)
             return self.history[-1]
-        row = {k: _jsonable(v) for k, v in row.items()}
+        row = {k: to_plain(v, leaves="json") for k, v in row.items()}
         self.history.append(row)
         return row
 
@@ -342,11 +331,11 @@ def train_cli(
     config_cls: Any,
     default_env: str,
     budget_field: str,
-    build: Callable[[argparse.Namespace, Any, Path], Any],
-    resume: Callable[[argparse.Namespace, Path], Any],
-    learn: Callable[[Any, int], Any] | None = None,
+    build: Callable[[argparse.Namespace, Any, Path], Agent],
+    resume: Callable[[argparse.Namespace, Path], Agent],
+    learn: Callable[[Agent, int], Agent] | None = None,
     extra_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
-    report: Callable[[Any], None] | None = None,
+    report: Callable[[Agent], None] | None = None,
 ) -> int:
     """The ``mbrl train ALGO`` driver shared by the three algorithms; returns the exit code.
 
@@ -366,7 +355,8 @@ def train_cli(
         config_cls: the algorithm's :class:`~torchrl_mbrl._common.config.Config` subclass.
         default_env (str): ``--env``'s default.
         budget_field (str): the config field ``learn(n)`` counts (e.g. ``"episodes"``).
-        build: ``(args, config, out_dir) -> agent`` writing to ``out_dir``.
+        build: ``(args, config, out_dir) -> agent`` writing to ``out_dir`` (an
+            :class:`~torchrl_mbrl.runs.agent.Agent`; anything else raises ``TypeError``).
         resume: ``(args, run_dir) -> agent`` loaded from the run directory's checkpoint.
         learn: ``(agent, n) -> agent`` (default ``agent.learn(n)``).
         extra_arguments: adds algorithm-only flags to the parser.
@@ -400,7 +390,7 @@ def train_cli(
                 + ", ".join(["--" + k.replace("_", "-") for k in given + others])
             )
         run_dir = Path(args.resume)
-        agent = resume(args, run_dir)
+        agent = require_agent(resume(args, run_dir), "resume")
         total = overrides.get(budget_field, getattr(agent.config, budget_field))
         out = run_dir
     else:
@@ -409,7 +399,7 @@ def train_cli(
         args.seed = 0 if args.seed is None else args.seed
         config = config_cls.for_env(env).replace(**overrides)
         out = Path(args.out) if args.out else default_run_dir(config_cls.algo, env, args.seed)
-        agent = build(args, config, out)
+        agent = require_agent(build(args, config, out), "build")
         total = getattr(config, budget_field)
     left = int(total) - int(agent.budget_done)
     if left > 0:

@@ -73,6 +73,7 @@ markdown_extensions:
 nav:
   - Home: index.md
   - Getting started: getting-started.md
+  - Architecture: architecture.md
   - Guides:
       - From SAC to MBPO: guides/sac-to-mbpo.md
       - Tasks and envs: guides/tasks.md

@@ -52,7 +52,8 @@ class TestPETSLensRows:
             rows = list(csv.DictReader(f))
         assert _expected_keys(STEPS) <= set(rows[0])
         assert rows[0]["decision/exploitation_gap"] == ""  # the random episode
-        for row, logged in zip(rows[1:], run.history[1:]):
+        assert len(rows) == len(run.history) == 3  # a random episode, two planned
+        for row, logged in zip(rows[1:], run.history[1:], strict=True):
             for key in _expected_keys(STEPS):
                 assert math.isclose(float(row[key]), logged[key], rel_tol=1e-9), key
 
@@ -99,9 +100,10 @@ def test_lenses_do_not_change_the_run() -> None:
     off = PETS(ENV, seed=3, max_episode_steps=6, lenses=False, **TINY).learn(2)
     assert [r["return"] for r in on.history] == [r["return"] for r in off.history]
     assert all(lens_keys(r) == [] for r in off.history)
-    for a, b in zip(on.dataset(), off.dataset()):
+    for a, b in zip(on.dataset(), off.dataset(), strict=True):
         assert torch.equal(a, b)
-    for (name, a), b in zip(on.model.state_dict().items(), off.model.state_dict().values()):
+    for (name, a), b in zip(on.model.state_dict().items(), off.model.state_dict().values(),
+                            strict=True):
         assert torch.equal(a, b), name
     for ga, gb in ((on.model.generator, off.model.generator),
                    (on.model_env.generator, off.model_env.generator),
@@ -114,7 +116,9 @@ def test_lens_values_survive_save_and_load(tmp_path: Path) -> None:
     first = PETS(ENV, seed=1, max_episode_steps=6, **TINY).learn(1)
     first.save(tmp_path / "agent.pt")
     resumed = PETS.load(tmp_path / "agent.pt").learn(1)
-    for a, b in zip(resumed.history, ref.history):
+    # the random row, the planned row before the save and the one after it, in both
+    assert len(resumed.history) == len(ref.history) == 3
+    for a, b in zip(resumed.history, ref.history, strict=True):
         assert {k: v for k, v in a.items() if k not in TIMINGS} == {
             k: v for k, v in b.items() if k not in TIMINGS
         }

@@ -225,7 +225,7 @@ _KILLED_RUN = textwrap.dedent(
     import gymnasium as gym
     import torch
     torch.set_num_threads(1)
-    import torchrl_mbrl.pets as pets
+    import torchrl_mbrl.pets.loop as pets  # make_env as the trainer sees it
     from torchrl_mbrl import cli
 
     mode, kill_at = sys.argv[1], int(sys.argv[2])

@@ -73,19 +73,29 @@ class TestTD:
         x = torch.tensor([0.0, 1, 2, 3, 4, 0, 1, 2])[:, None]
         v.add(x, torch.zeros_like(x), x + 1)
         v._prepare_update()
-        boot = v.target_net(x + 1).squeeze(-1).detach()
-        last = [False, False, False, False, True, False, False, True]
-        expected = [0.0] * 8
-        for t in reversed(range(8)):
-            alive = 0.0 if t == 4 else 1.0
-            if last[t]:
-                expected[t] = 1.0 + gamma * alive * float(boot[t])
-            else:
-                expected[t] = 1.0 + gamma * ((1 - lam) * float(boot[t]) + lam * expected[t + 1])
+        boot = v.target_net(x + 1).squeeze(-1).detach().double()  # V'(s_{t+1})
+        # the forward view (Sutton & Barto, eq. 12.3), not the code's backward recursion: the
+        # lambda-weighted mix of the n-step returns G_t^(n) = sum_{k<n} gamma^k r_{t+k} +
+        # gamma^n V'(s_{t+n}), up to the end of the piece (no V' after the termination at 4)
+        pieces, terminated = [(0, 4), (5, 7)], {4}
+        expected = []
+        for first, end in pieces:
+            for t in range(first, end + 1):
+                steps = end - t + 1
+                n_step = []
+                for n in range(1, steps + 1):
+                    g = sum(gamma**k * 1.0 for k in range(n))  # every reward is 1
+                    if t + n - 1 not in terminated:
+                        g += gamma**n * float(boot[t + n - 1])
+                    n_step.append(g)
+                mixed = sum((1 - lam) * lam ** (n - 1) * n_step[n - 1] for n in range(1, steps))
+                expected.append(mixed + lam ** (steps - 1) * n_step[-1])
         if lam == 0.0:
             assert "target" not in v._data  # TD(0) bootstraps inside each gradient step
+            targets = v._critic_target({k: t[:8] for k, t in v._data.items()})
         else:
-            torch.testing.assert_close(v._data["target"][:8], torch.tensor(expected))
+            targets = v._data["target"][:8]
+        torch.testing.assert_close(targets, torch.tensor(expected, dtype=torch.float32))
         if lam == 1.0:  # the discounted return to termination, whatever the network says
             torch.testing.assert_close(v._data["target"][:5],
                                        torch.tensor([4.0951, 3.439, 2.71, 1.9, 1.0]))
@@ -150,8 +160,8 @@ class TestModelBranches:
         assert v.owed_branches == 6
         v.update(1)
         assert v.owed_branches == 0
-        n = v._pool_size
-        pool = {k: t[:n] for k, t in v._pool.items()}
+        n = len(v.branch_pool)
+        pool = {k: t[:n] for k, t in v.branch_pool.rows.items()}
         from_zero = int((pool["obs"] == 0).sum())  # branches started at 0 (the rest at 3)
         # from 0: 0 -> 1 -> 2, then cut; from 3: 3 -> 4 -> 5, terminated
         assert n == 12 and 0 < from_zero < 6
@@ -171,10 +181,10 @@ class TestModelBranches:
         v.set_dynamics(lambda obs, action: obs + 100.0)  # model rows have next_obs >= 100
         v.add(torch.zeros(2, 1), torch.zeros(2, 1), torch.ones(2, 1))
         v.update(1)  # 8 branches owed, only the 6 the pool can hold are rolled out
-        assert v._pool_size == 6 and v._pool_pos == 0 and v.owed_branches == 0
+        assert len(v.branch_pool) == 6 and v.branch_pool.pos == 0 and v.owed_branches == 0
         v.add(torch.zeros(1, 1), torch.zeros(1, 1), torch.ones(1, 1))
         v.update(1)  # 4 more overwrite the oldest 4
-        assert v._pool_size == 6 and v._pool_pos == 4
+        assert len(v.branch_pool) == 6 and v.branch_pool.pos == 4
         batch = v._batch()
         assert batch["obs"].shape == (16, 1)
         assert bool((batch["next_obs"][:4] == 1).all())  # 25 % real rows first
@@ -216,7 +226,7 @@ class TestModelBranches:
         again = PETS("Pendulum-v1", seed=3, **cfg).learn(3)
         planned = [r for r in whole.history if not r["random"]]
         assert all(r["value/branch_rows"] > 0 for r in planned)
-        assert planned[-1]["value/model_pool"] == whole.value._pool_size > 0
+        assert planned[-1]["value/model_pool"] == len(whole.value.branch_pool) > 0
         assert [r["return"] for r in again.history] == [r["return"] for r in whole.history]
         part = PETS("Pendulum-v1", seed=3, out_dir=tmp_path / "run", **cfg).learn(2)
         del part
@@ -224,7 +234,8 @@ class TestModelBranches:
         assert [r["return"] for r in resumed.history] == [r["return"] for r in whole.history]
         for k, w in _weights(whole).items():
             torch.testing.assert_close(w, _weights(resumed)[k], rtol=0, atol=0)
-        torch.testing.assert_close(resumed.value._pool["obs"], whole.value._pool["obs"])
+        torch.testing.assert_close(resumed.value.branch_pool.rows["obs"],
+                                   whole.value.branch_pool.rows["obs"])
 
 
 def test_a_diverging_value_warns():

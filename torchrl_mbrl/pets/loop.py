@@ -147,7 +147,7 @@ class PETS(PETSCheckpoint):
             (e.g. :class:`sb3_mbrl.SACStateValue` of an agent trained by MBPO, with the
             agent's ``gamma``); it is not saved with the agent (pass it again to ``load``).
             For a value learned while PETS collects, set ``terminal_value="sac"`` or ``"td"``
-            instead (:mod:`torchrl_mbrl.value`).
+            instead (:mod:`torchrl_mbrl.pets.terminal_value`).
         **overrides: flat :class:`PETSConfig` field names applied over ``config``
             (``top_k=10``, ``num_members=3``, ``episodes=5``, ...); an unknown name raises a
             ``TypeError`` naming the closest option.
@@ -359,7 +359,7 @@ class PETS(PETSCheckpoint):
     # -- the loop -----------------------------------------------------------------------------
     def run_episode(self, random: bool = False, bar: Any = None) -> dict[str, Any]:
         """Run one real episode (random actions or planned), store its transitions; returns
-        its row (:meth:`learn` adds the fit's keys and the times)."""
+        its row (:meth:`learn` adds the fit's keys and the run's CPU and wall time)."""
         if self.logger is not None:
             self.logger.check()  # a dead run dir stops the run here, not at the final save
         td: TensorDictBase = self.env.reset()

@@ -7,6 +7,8 @@ methods that combine short-horizon MPC with a learned value (POLO, LOOP, TD-MPC)
 ``discount**H * V(s_H)`` to each return; :class:`~torchrl_mbrl.planners.PETSPlanner` takes such
 a ``terminal_value`` and this module learns one while PETS collects
 (``PETS(..., terminal_value="sac")``, ``mbrl train pets --terminal-value sac``).
+Its settings are :class:`~torchrl_mbrl.pets.config.ValueConfig`; with ``value_branches``
+the SAC learner also learns from model branches (:mod:`~torchrl_mbrl.pets.value_pool`).
 
 Two learners, both off-policy on the PETS loop's real transitions, with rewards and
 terminations from the task's own functions (the same ones the planner scores with, so the

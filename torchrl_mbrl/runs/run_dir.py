@@ -18,6 +18,7 @@ from tqdm.auto import tqdm
 from torchrl_mbrl._common.plain import to_plain
 from torchrl_mbrl._common.serialization import atomic_open, atomic_write, check_writable
 from torchrl_mbrl.runs.agent import Agent, require_agent
+from torchrl_mbrl.runs.guard import claim_run_dir, next_free_run_dir, release_with
 
 __all__ = [
     "RunDirMixin",
@@ -230,12 +231,20 @@ class RunDirMixin:
         x_key: str = "env_steps",
         y_key: str = "return",
         rows: Sequence[Mapping[str, Any]] | None = None,
+        overwrite: bool = False,
     ) -> None:
-        """Set :attr:`out_dir`, :attr:`logger` and :attr:`history` (``rows`` when resuming)."""
+        """Set :attr:`out_dir`, :attr:`logger` and :attr:`history` (``rows`` when resuming).
+
+        The directory is claimed first (:func:`~torchrl_mbrl.runs.guard.claim_run_dir`): a
+        fresh run (``rows is None``) into a directory that holds a run is refused unless
+        ``overwrite``, and a directory another process writes is refused either way.
+        """
         self.out_dir = None if out_dir is None else Path(out_dir)
         logger = None
         self.history = [dict(r) for r in rows or ()]
         if self.out_dir is not None:
+            claim = claim_run_dir(self.out_dir, resume=rows is not None, overwrite=overwrite)
+            release_with(self, claim)
             logger = RunLogger(
                 self.out_dir, config=config, x_key=x_key, y_key=y_key, title=title,
                 rows=self.history,
@@ -372,6 +381,8 @@ def train_cli(
                         "recorded runs)")
     p.add_argument("--resume", default=None, metavar="RUN_DIR",
                    help="continue the run in RUN_DIR from its last checkpoint")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the run already in --out (default: such a directory is refused)")
     if extra_arguments is not None:
         extra_arguments(p)
     config_cls.add_arguments(p)
@@ -384,6 +395,7 @@ def train_cli(
     if args.resume is not None:
         others = sorted(k for k in overrides if k not in (budget_field, "progress"))
         given = [f for f in ("env", "seed", "out") if getattr(args, f) is not None]
+        given += ["overwrite"] if args.overwrite else []
         if others or given:
             p.error(
                 "--resume continues the run with its saved config; drop "
@@ -398,8 +410,16 @@ def train_cli(
         args.env = env
         args.seed = 0 if args.seed is None else args.seed
         config = config_cls.for_env(env).replace(**overrides)
-        out = Path(args.out) if args.out else default_run_dir(config_cls.algo, env, args.seed)
+        if args.out:
+            out = Path(args.out)
+        else:  # repeated runs never collide: runs/<algo>/<env>-s<seed>, then _1, _2, ...
+            out = next_free_run_dir(default_run_dir(config_cls.algo, env, args.seed))
+            print(f"run directory: {out}")
+        # refuse (or clear, with --overwrite) before anything is built; the agent then writes
+        # under this process's claim
+        claim = claim_run_dir(out, overwrite=args.overwrite)
         agent = require_agent(build(args, config, out), "build")
+        release_with(agent, claim)
         total = getattr(config, budget_field)
     left = int(total) - int(agent.budget_done)
     if left > 0:

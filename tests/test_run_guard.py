@@ -41,13 +41,15 @@ def _mbrl(*args: str, cwd: Path | None = None) -> subprocess.Popen[str]:
 
 
 class TestRefusal:
-    def test_a_second_run_into_a_finished_directory_is_refused_untouched(self, tmp_path):
+    def test_a_second_run_into_a_finished_directory_is_refused_untouched(self, tmp_path, capsys):
         run = tmp_path / "run"
         assert main(["train", "pets", *TINY, "--out", str(run)]) == 0
         before = _snapshot(run)
-        with pytest.raises(RunDirectoryExistsError) as err:
+        with pytest.raises(SystemExit) as exit_:
             main(["train", "pets", *TINY, "--seed", "1", "--out", str(run)])
-        message = str(err.value)
+        assert exit_.value.code == 2
+        message = capsys.readouterr().err
+        assert message.startswith("mbrl train pets: error: ") and "already holds a run" in message
         assert f"--resume {run}" in message and "--overwrite" in message
         assert "overwrite=True" in message
         assert _snapshot(run) == before, "a refused run changed the directory"

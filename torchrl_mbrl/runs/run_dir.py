@@ -18,7 +18,13 @@ from tqdm.auto import tqdm
 from torchrl_mbrl._common.plain import to_plain
 from torchrl_mbrl._common.serialization import atomic_open, atomic_write, check_writable
 from torchrl_mbrl.runs.agent import Agent, require_agent
-from torchrl_mbrl.runs.guard import claim_run_dir, next_free_run_dir, release_with
+from torchrl_mbrl.runs.guard import (
+    RunDirectoryExistsError,
+    RunDirectoryLockedError,
+    claim_run_dir,
+    next_free_run_dir,
+    release_with,
+)
 
 __all__ = [
     "RunDirMixin",
@@ -402,7 +408,10 @@ def train_cli(
                 + ", ".join(["--" + k.replace("_", "-") for k in given + others])
             )
         run_dir = Path(args.resume)
-        agent = require_agent(resume(args, run_dir), "resume")
+        try:
+            agent = require_agent(resume(args, run_dir), "resume")
+        except RunDirectoryLockedError as err:
+            p.exit(2, f"{prog}: error: {err}\n")
         total = overrides.get(budget_field, getattr(agent.config, budget_field))
         out = run_dir
     else:
@@ -417,7 +426,10 @@ def train_cli(
             print(f"run directory: {out}")
         # refuse (or clear, with --overwrite) before anything is built; the agent then writes
         # under this process's claim
-        claim = claim_run_dir(out, overwrite=args.overwrite)
+        try:
+            claim = claim_run_dir(out, overwrite=args.overwrite)
+        except (RunDirectoryExistsError, RunDirectoryLockedError) as err:
+            p.exit(2, f"{prog}: error: {err}\n")
         agent = require_agent(build(args, config, out), "build")
         release_with(agent, claim)
         total = getattr(config, budget_field)

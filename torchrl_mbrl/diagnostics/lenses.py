@@ -21,6 +21,13 @@ Sign conventions: ``decision/exploitation_gap = decision/predicted_return -
 decision/realised_return``; positive means the model was optimistic about what was executed.
 PILCO's costs enter as returns ``-cost``, so its gap is ``realised_cost - predicted_cost``.
 
+One orchestration builds the row for all three algorithms: :func:`lens_row` takes the
+algorithm's pieces (the model's :class:`FreshPrediction` of the fresh transitions, the
+open-loop RMSEs of the executed trajectory, a :class:`DecisionEvidence` with the predicted and
+realised returns and the query / training-row spreads) and returns the keys. The measurements
+on models (spreads, fresh predictions, open-loop errors, off-support shares) are the probes of
+:mod:`torchrl_mbrl.diagnostics.probes`, re-exported here.
+
 The keys (:data:`LENS_KEYS` holds the same table):
 
 =================================  ========================================================
@@ -58,26 +65,39 @@ where the algorithm fits with a holdout split (PETS, MBPO), not for PILCO.
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from torchrl_mbrl.models.metrics import calibration, gaussian_nll, open_loop_error
+from torchrl_mbrl.diagnostics.probes import (
+    OPEN_LOOP_HORIZONS,
+    FreshPrediction,
+    fresh_prediction,
+    model_spread,
+    off_support_fraction,
+    open_loop_metrics,
+    spread_score,
+)
+from torchrl_mbrl.models.metrics import calibration, gaussian_nll
 
 if TYPE_CHECKING:
-    from torchrl_mbrl.models.dynamics import DynamicsModel
+    from torchrl_mbrl.diagnostics.probes import LensModel
 
 __all__ = [
     "LENS_KEYS",
     "LENS_PREFIXES",
     "OPEN_LOOP_HORIZONS",
+    "DecisionEvidence",
+    "FreshPrediction",
     "decision_metrics",
     "fidelity_metrics",
     "lens_keys",
+    "lens_row",
     "model_lens_metrics",
     "model_spread",
     "off_support_fraction",
@@ -88,7 +108,6 @@ __all__ = [
 ]
 
 LENS_PREFIXES: tuple[str, ...] = ("fidelity", "uncertainty", "decision")
-OPEN_LOOP_HORIZONS: tuple[int, ...] = (1, 5, 10, 25)
 
 LENS_KEYS: dict[str, str] = {
     "fidelity/holdout_nll": "one-step NLL per dimension on the fit's held-out real rows",
@@ -130,24 +149,6 @@ def lens_keys(row: Mapping[str, Any], lens: str | None = None) -> list[str]:
     return [k for p in prefixes for k in row if k.startswith(p + "/")]
 
 
-def spread_score(var: Tensor, scale: Tensor | None = None) -> Tensor:
-    """One spread per row: ``sqrt(mean_d var_d / scale_d**2)``.
-
-    Args:
-        var (Tensor): `[N, d]` (or `[N]`) variances.
-        scale (Tensor, optional): `[d]` per-dimension scale (e.g. the model's target std), so
-            dimensions of different units weigh alike.
-
-    Returns:
-        Tensor `[N]`.
-    """
-    if var.dim() == 1:
-        var = var.unsqueeze(-1)
-    if scale is not None:
-        var = var / scale.to(var).pow(2).clamp_min(1e-12)
-    return var.mean(-1).clamp_min(0.0).sqrt()
-
-
 def rank_correlation(x: Tensor, y: Tensor) -> float:
     """Spearman rank correlation of two `[N]` tensors (``nan`` when undefined).
 
@@ -162,31 +163,6 @@ def rank_correlation(x: Tensor, y: Tensor) -> float:
     if x_np.size < 3 or np.ptp(x_np) == 0 or np.ptp(y_np) == 0:
         return math.nan
     return float(spearmanr(x_np, y_np).statistic)
-
-
-def off_support_fraction(
-    query_spread: Tensor, reference_spread: Tensor, quantile: float = 0.95
-) -> float:
-    """Share of query rows whose spread exceeds the reference's ``quantile``.
-
-    Args:
-        query_spread (Tensor): `[M]` epistemic spread of planned / branched states.
-        reference_spread (Tensor): `[N]` the same on the model's training inputs.
-        quantile (float): the reference level; on-support queries give about ``1 - quantile``.
-
-    Returns:
-        A share in ``[0, 1]`` (``nan`` without rows).
-
-    Examples:
-        >>> ref = torch.linspace(0.0, 1.0, 101)
-        >>> off_support_fraction(torch.tensor([0.5, 0.99, 2.0, 3.0]), ref)
-        0.75
-    """
-    if query_spread.numel() == 0 or reference_spread.numel() == 0:
-        return math.nan
-    ref = reference_spread.detach().double().reshape(-1)
-    level = torch.quantile(ref, quantile)
-    return float((query_spread.detach().double().reshape(-1) > level).double().mean())
 
 
 def _standardise(
@@ -281,17 +257,108 @@ def decision_metrics(
     return out
 
 
-def _spread(model: DynamicsModel, var: Tensor) -> Tensor:
-    return spread_score(var, model.target_std[..., : model.obs_dim])
+@dataclasses.dataclass(frozen=True)
+class DecisionEvidence:
+    """What the decision lens compares: the model's return for what was executed, the real
+    return of the same behaviour, and where the model was queried.
+
+    Attributes:
+        predicted_return (float): the model's return (PILCO: ``-predicted_cost``).
+        realised_return (float): the real return (PILCO: ``-realised_cost``).
+        query_spread (Tensor, optional): `[M]` epistemic spread of the planned / branched
+            states the decision rule queried
+            (:func:`~torchrl_mbrl.diagnostics.probes.model_spread`).
+        reference_spread (Tensor, optional): `[N]` the same at the model's training rows.
+            ``decision/off_support_fraction`` is logged only with both (``nan`` where either
+            has no rows).
+    """
+
+    predicted_return: float
+    realised_return: float
+    query_spread: Tensor | None = None
+    reference_spread: Tensor | None = None
+
+
+def lens_row(
+    fresh: FreshPrediction | None = None,
+    *,
+    open_loop: Mapping[str, float] | None = None,
+    decision: DecisionEvidence | None = None,
+) -> dict[str, float]:
+    """The lens keys of one retrain (PETS, MBPO) or trial (PILCO): the one orchestration.
+
+    Every algorithm hands over its own pieces, measured on the data collected since the
+    model's last fit and before refitting; this function turns them into the row's keys,
+    in the same order for all three (fresh fidelity, uncertainty, open-loop, decision):
+
+    - ``fresh``: the model's one-step prediction of the fresh transitions
+      (:func:`~torchrl_mbrl.diagnostics.probes.fresh_prediction` for a
+      :class:`~torchrl_mbrl.models.DynamicsModel`; a GP's mean and variances for PILCO)
+      gives ``fidelity/fresh_*`` and ``uncertainty/*`` in the prediction's standardised
+      units, the realised errors ranked against its epistemic spread;
+    - ``open_loop``: the ``fidelity/open_loop_rmse_h{h}`` keys of the executed trajectory
+      (:func:`~torchrl_mbrl.diagnostics.probes.open_loop_metrics`,
+      :func:`~torchrl_mbrl.diagnostics.probes.pooled_open_loop_metrics` or
+      :func:`~torchrl_mbrl.diagnostics.probes.path_open_loop_metrics`), copied as given;
+    - ``decision``: ``decision/*`` (:func:`decision_metrics`), the off-support share from
+      its spreads (:func:`~torchrl_mbrl.diagnostics.probes.off_support_fraction`).
+
+    A piece left ``None`` adds no keys. The pieces are plain values: a caller whose probes
+    draw from a random stream measures them in the order above (open-loop draws before the
+    decision lens'), so a row does not depend on who assembles it. The ``holdout`` keys come
+    from the refit itself and are added by the algorithm after it.
+
+    Args:
+        fresh (FreshPrediction, optional): the one-step prediction of the fresh rows.
+
+    Keyword Args:
+        open_loop (Mapping[str, float], optional): open-loop RMSE keys.
+        decision (DecisionEvidence, optional): predicted vs realised return, query spreads.
+
+    Returns:
+        dict[str, float]: the lens keys measured.
+
+    Examples:
+        >>> fresh = FreshPrediction(mean=torch.zeros(4, 2), var=torch.ones(4, 2),
+        ...                         target=torch.ones(4, 2), epistemic_var=torch.ones(4, 2))
+        >>> row = lens_row(fresh, open_loop={"fidelity/open_loop_rmse_h1": 0.5},
+        ...                decision=DecisionEvidence(120.0, 80.0))
+        >>> row["fidelity/fresh_mse"], row["decision/exploitation_gap"]
+        (1.0, 40.0)
+        >>> sorted(row) == sorted(lens_keys(row))  # every key is a lens key
+        True
+        >>> ref = torch.linspace(0.0, 1.0, 101)
+        >>> lens_row(decision=DecisionEvidence(1.0, 1.0, torch.tensor([0.5, 2.0]), ref))[
+        ...     "decision/off_support_fraction"]
+        0.5
+    """
+    out: dict[str, float] = {}
+    if fresh is not None:
+        scale = fresh.scale
+        out.update(fidelity_metrics(fresh.mean, fresh.var, fresh.target, prefix="fresh",
+                                    scale=scale))
+        out.update(uncertainty_metrics(fresh.mean, fresh.var, fresh.target,
+                                       spread=spread_score(fresh.epistemic_var, scale),
+                                       scale=scale))
+    if open_loop:
+        out.update(open_loop)
+    if decision is not None:
+        off_support = None
+        if decision.query_spread is not None and decision.reference_spread is not None:
+            off_support = off_support_fraction(decision.query_spread, decision.reference_spread)
+        out.update(decision_metrics(decision.predicted_return, decision.realised_return,
+                                    off_support=off_support))
+    return out
 
 
 @torch.no_grad()
 def model_lens_metrics(
-    model: DynamicsModel, obs: Tensor, action: Tensor, next_obs: Tensor
+    model: LensModel, obs: Tensor, action: Tensor, next_obs: Tensor
 ) -> dict[str, float]:
     """Fidelity and uncertainty of a fitted :class:`DynamicsModel` on fresh transitions.
 
-    Call it with the transitions collected since the model's last fit, before refitting.
+    Call it with the transitions collected since the model's last fit, before refitting:
+    ``lens_row(fresh_prediction(model, obs, action, next_obs))``.
 
     Args:
         model (DynamicsModel): the current (not yet refitted) model.
@@ -301,69 +368,4 @@ def model_lens_metrics(
         ``fidelity/fresh_nll``, ``fidelity/fresh_mse`` and the ``uncertainty/*`` keys
         (error ranks against the ensemble's disagreement); empty without rows.
     """
-    if obs.shape[0] == 0:
-        return {}
-    dev = model.input_mean.device
-    obs, action, next_obs = (t.to(dev, torch.float32) for t in (obs, action, next_obs))
-    pred = model.predict(obs, action)
-    scale = model.target_std[..., : model.obs_dim]
-    out = fidelity_metrics(
-        pred.next_obs_mean, pred.total_var, next_obs, prefix="fresh", scale=scale
-    )
-    out.update(
-        uncertainty_metrics(
-            pred.next_obs_mean, pred.total_var, next_obs,
-            spread=_spread(model, pred.epistemic_var), scale=scale,
-        )
-    )
-    return out
-
-
-@torch.no_grad()
-def model_spread(model: DynamicsModel, obs: Tensor, action: Tensor) -> Tensor:
-    """The epistemic spread `[N]` of ``model`` at rows ``obs`` `[N, o]`, ``action`` `[N, a]`
-    (compare planned states' spread with the training rows' in :func:`off_support_fraction`)."""
-    dev = model.input_mean.device
-    pred = model.predict(obs.to(dev, torch.float32), action.to(dev, torch.float32))
-    return _spread(model, pred.epistemic_var)
-
-
-@torch.no_grad()
-def open_loop_metrics(
-    model: DynamicsModel,
-    obs: Tensor,
-    actions: Tensor,
-    *,
-    horizons: Sequence[int] = OPEN_LOOP_HORIZONS,
-    max_starts: int = 32,
-    num_particles: int = 20,
-    generator: torch.Generator | None = None,
-) -> dict[str, float]:
-    """``fidelity/open_loop_rmse_h{h}`` along one executed trajectory.
-
-    Windows of the longest usable horizon start at up to ``max_starts`` evenly spaced steps;
-    the model rolls each open-loop under the executed actions (TS-inf particles).
-
-    Args:
-        model (DynamicsModel): the model that planned the trajectory.
-        obs (Tensor): `[T + 1, o]` the executed trajectory's observations.
-        actions (Tensor): `[T, a]` its actions.
-        horizons (Sequence[int]): which horizons to report (those ``<= T``).
-        max_starts (int): how many windows.
-        num_particles (int): particles per window.
-        generator (torch.Generator, optional): the rollouts' randomness.
-    """
-    steps = actions.shape[0]
-    usable = [h for h in horizons if h <= steps]
-    if not usable:
-        return {}
-    h_max = max(usable)
-    last_start = steps - h_max
-    starts = torch.linspace(0, last_start, min(max_starts, last_start + 1)).round().long()
-    starts = torch.unique(starts)
-    win_obs = torch.stack([obs[s : s + h_max + 1] for s in starts.tolist()])
-    win_act = torch.stack([actions[s : s + h_max] for s in starts.tolist()])
-    err = open_loop_error(
-        model, win_obs, win_act, num_particles=num_particles, generator=generator
-    )
-    return {f"fidelity/open_loop_rmse_h{h}": float(err.rmse[h - 1]) for h in usable}
+    return lens_row(fresh_prediction(model, obs, action, next_obs))

@@ -40,13 +40,11 @@ from torch import Tensor
 from torchrl_mbrl._common.config import Config, option, spawn_seeds
 from torchrl_mbrl._common.nonfinite import NonFiniteError, OnNonFinite, check_transition
 from torchrl_mbrl._common.serialization import load_checkpoint, save_checkpoint
-from torchrl_mbrl.diagnostics.lenses import (
-    OPEN_LOOP_HORIZONS,
-    decision_metrics,
-    fidelity_metrics,
-    off_support_fraction,
+from torchrl_mbrl.diagnostics.lenses import DecisionEvidence, lens_row
+from torchrl_mbrl.diagnostics.probes import (
+    FreshPrediction,
+    path_open_loop_metrics,
     spread_score,
-    uncertainty_metrics,
 )
 from torchrl_mbrl.pilco.controllers import LinearController, RBFController
 from torchrl_mbrl.pilco.gp import GPDynamics
@@ -581,34 +579,27 @@ class PILCO(RunDirMixin):
             predicted_cost (float): ``J`` of the trial.
         """
         x, y = self._transitions(ep)
-        out: dict[str, float] = {}
         y_train = torch.as_tensor(np.concatenate(self.targets), dtype=F64, device=self.device)
         scale = y_train.std(0).clamp_min(1e-12)  # the GP's training target std (train_std)
+        fresh = None
         if x.shape[0] > 0:
             xt = torch.as_tensor(x, dtype=F64, device=self.device)
             yt = torch.as_tensor(y, dtype=F64, device=self.device)
             mean, latent = self.gp.predict(xt)
-            var = latent + self.gp.noise_var[None, :]
-            out.update(fidelity_metrics(mean, var, yt, prefix="fresh", scale=scale))
-            out.update(uncertainty_metrics(mean, var, yt, spread=spread_score(latent, scale),
-                                           scale=scale))
-        executed = ep["states"]
-        for h in OPEN_LOOP_HORIZONS:
-            if h < len(predicted_means) and h < executed.shape[0]:
-                err = predicted_means[h].cpu().numpy() - executed[h]
-                if self.angle_dims:
-                    ad = list(self.angle_dims)
-                    err[ad] = _wrap_angle(err[ad])
-                out[f"fidelity/open_loop_rmse_h{h}"] = float(np.sqrt(np.mean(err**2)))
+            fresh = FreshPrediction(mean=mean, var=latent + self.gp.noise_var[None, :],
+                                    target=yt, epistemic_var=latent, scale=scale)
+        open_loop = path_open_loop_metrics(predicted_means, ep["states"],
+                                           angle_dims=self.angle_dims)
         states = torch.stack(list(predicted_means[:-1])).cpu().numpy()  # x_0 .. x_{H-1}
         z = torch.as_tensor(self._augmented(states), dtype=F64, device=self.device)
         query = torch.cat([z, self.controller(z)], dim=-1)
         train_x = torch.as_tensor(np.concatenate(self.inputs), dtype=F64, device=self.device)
-        q_var = self.gp.predict(query)[1]
-        ref_var = self.gp.predict(train_x)[1]
-        off = off_support_fraction(spread_score(q_var, scale), spread_score(ref_var, scale))
-        out.update(decision_metrics(-predicted_cost, -ep["cost"], off_support=off))
-        return out
+        decision = DecisionEvidence(
+            -predicted_cost, -ep["cost"],
+            query_spread=spread_score(self.gp.predict(query)[1], scale),
+            reference_spread=spread_score(self.gp.predict(train_x)[1], scale),
+        )
+        return lens_row(fresh, open_loop=open_loop, decision=decision)
 
     # ------------------------------------------------------------------ main loop
     def _log(self, row: dict[str, Any]) -> None:

@@ -1,6 +1,6 @@
 """PILCO: GP dynamics with analytic moment matching and gradient-based policy search."""
 
-from torchrl_mbrl.pilco.controllers import LinearController, RBFController, Squash
+from torchrl_mbrl.pilco.controllers import CachesWeights, LinearController, RBFController, Squash
 from torchrl_mbrl.pilco.cost import SaturatingCost, cartpole_tip_cost, pendulum_tip_cost
 from torchrl_mbrl.pilco.gp import GPDynamics
 from torchrl_mbrl.pilco.propagation import (
@@ -14,6 +14,7 @@ from torchrl_mbrl.pilco.trainer import PILCO, PILCOConfig
 
 __all__ = [
     "PILCO",
+    "CachesWeights",
     "GPDynamics",
     "LinearController",
     "PILCOConfig",

@@ -14,6 +14,8 @@ from __future__ import annotations
 import contextlib
 import math  # noqa: F401 - used by the doctests
 from collections.abc import Iterator
+from contextlib import AbstractContextManager
+from typing import Protocol, runtime_checkable
 
 import torch
 from torch import Tensor, nn
@@ -21,9 +23,21 @@ from torch import Tensor, nn
 from torchrl_mbrl.pilco.moments import se_kernel, se_moment_match
 from torchrl_mbrl.pilco.propagation import trig_moments
 
-__all__ = ["LinearController", "RBFController", "Squash"]
+__all__ = ["CachesWeights", "LinearController", "RBFController", "Squash"]
 
 _SQUASHES = ("sin", "sin3", "none")
+
+
+@runtime_checkable
+class CachesWeights(Protocol):
+    """A controller that computes weights derived from its parameters once per rollout.
+
+    Optional for a PILCO controller: the trainer runs each moment-matched rollout inside
+    ``cached_weights()`` when the controller has it (:class:`RBFController` does), and
+    without it otherwise.
+    """
+
+    def cached_weights(self) -> AbstractContextManager[None]: ...
 
 
 def _as_bounds(

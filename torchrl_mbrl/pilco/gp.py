@@ -204,6 +204,12 @@ class GPDynamics(nn.Module):
         return self._fitted
 
     @property
+    def generator(self) -> torch.Generator:
+        """The CPU generator of the sparse fit's subset draws (a trainer checkpoints its
+        state to resume the run bitwise)."""
+        return self._generator
+
+    @property
     def input_dim(self) -> int:
         self._check_fitted()
         return self.train_x.shape[-1]

@@ -21,124 +21,54 @@ Note:
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import copy
-import dataclasses
 import math
 import os
 import time
 from collections.abc import Sequence
-from pathlib import Path
-from typing import Any, ClassVar, Literal
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
 import torch
 from torch import Tensor
 
-from torchrl_mbrl._common.config import Config, option, spawn_seeds
+from torchrl_mbrl._common.config import spawn_seeds
+from torchrl_mbrl._common.lazy import lazy_exports
 from torchrl_mbrl._common.nonfinite import NonFiniteError, OnNonFinite, check_transition
-from torchrl_mbrl._common.serialization import load_checkpoint, save_checkpoint
 from torchrl_mbrl.diagnostics.lenses import DecisionEvidence, lens_row
 from torchrl_mbrl.diagnostics.probes import (
     FreshPrediction,
     path_open_loop_metrics,
     spread_score,
 )
-from torchrl_mbrl.pilco.controllers import LinearController, RBFController
+from torchrl_mbrl.pilco.config import DEFAULT_ENV, SEED_STREAMS, PILCOConfig
+from torchrl_mbrl.pilco.controllers import CachesWeights, LinearController, RBFController
 from torchrl_mbrl.pilco.gp import GPDynamics
+from torchrl_mbrl.pilco.persistence import PILCOCheckpoint
 from torchrl_mbrl.pilco.propagation import augment_angles, augmented_input_indices, propagate
 from torchrl_mbrl.pilco.setups import PILCOSetup, get_setup
-from torchrl_mbrl.runs.run_dir import RunDirMixin, train_cli
 
-__all__ = ["PILCO", "PILCOConfig", "cli_main"]
+if TYPE_CHECKING:
+    from tqdm import tqdm
 
+    from torchrl_mbrl.pilco.cli import cli_main
+
+__all__ = ["DEFAULT_ENV", "PILCO", "SEED_STREAMS", "PILCOConfig", "cli_main"]
+
+#: the dtype of every PILCO tensor (GP, controller, cost, moments)
 F64 = torch.float64
-DEFAULT_ENV = "mbrl/CartPoleSwingUp-v0"
-# The run's independent random streams (spawn_seeds order: append new names at the end).
-SEED_STREAMS = ("env", "action_space", "random_actions", "controller", "gp", "restarts")
+
+# cli_main lives in pilco/cli.py (above the trainer); this path keeps importing it
+__getattr__, __dir__ = lazy_exports(__name__, {"cli_main": "torchrl_mbrl.pilco.cli"}, globals())
 
 
 def _wrap_angle(x: np.ndarray) -> np.ndarray:
     return np.arctan2(np.sin(x), np.cos(x))
 
 
-def _plain(value: Any) -> Any:
-    # numpy scalars -> Python numbers, arrays -> tensors: what weights_only loading accepts.
-    if isinstance(value, np.ndarray):
-        return torch.from_numpy(np.ascontiguousarray(value))
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return type(value)(_plain(v) for v in value)
-    return value
-
-
-@dataclasses.dataclass
-class PILCOConfig(Config):
-    """Every setting of a PILCO run, with its default (the ``mbrl train pilco`` flags alike).
-
-    ``PILCO(env_id)`` uses :meth:`for_env`: the preset of the id when it has one (below),
-    else these defaults. Keyword overrides of :class:`PILCO` and the CLI flags replace single
-    fields.
-
-    Examples:
-        >>> PILCOConfig.for_env("mbrl/CartPoleSwingUp-v0").opt_iters  # the preset
-        50
-        >>> PILCOConfig().replace(num_basis=10, controller="linear").num_basis
-        10
-    """
-
-    algo: ClassVar[str] = "pilco"
-    presets: ClassVar[dict[str, dict[str, Any]]] = {
-        # examples/benchmarks/results/pilco_swingup.md, on the spawn_seeds streams
-        # (2026-12-15): 50 L-BFGS iterations per trial (<= 62 evaluations of J) and two random
-        # rollouts solved the swing-up at trials 5 / 6 / 5 on seeds 0 / 1 / 2; with one random
-        # rollout, seed 0 failed within 10 trials (its rollout barely moved the pole) and
-        # seeds 1 / 2 needed 7 / 6 trials.
-        "mbrl/CartPoleSwingUp-v0": {"opt_iters": 50, "num_random_rollouts": 2},
-        # Same file: 30 iterations per trial solved the Pendulum swing-up by trial 4-5
-        # in 3 of 3 seeds (returns -357 to -347 at the first success; random: -695).
-        "Pendulum-v1": {"opt_iters": 30},
-    }
-
-    trials: int = option(10, help="policy-search trials of a run (after the random rollouts)")
-    controller: str = option(
-        "rbf",
-        help="'rbf' (RBFController) or 'linear' (LinearController); a controller module "
-        "passed as PILCO(controller=module) is recorded here by its class name",
-    )
-    num_basis: int = option(50, help="RBF basis functions")
-    squash: Literal["sin3", "sin", "none"] = option(
-        "sin3", help="squashing of the controller output to the action bounds"
-    )
-    horizon: int | None = option(None, help="planning horizon in steps (none: the episode)")
-    num_random_rollouts: int = option(
-        1, help="rollouts with uniform random actions before trial 1", flag="--random-rollouts"
-    )
-    optimizer: Literal["lbfgs", "adam"] = option("lbfgs", help="policy optimiser")
-    opt_iters: int = option(100, help="L-BFGS iterations or Adam steps per trial")
-    opt_restarts: int = option(
-        0, help="extra optimisations from perturbed parameters per trial (best kept)"
-    )
-    lr: float = option(0.01, help="Adam's learning rate (L-BFGS uses a line search)")
-    max_inducing: int | None = option(
-        300, help="the GP goes sparse (FITC) above this many points (none: always full)"
-    )
-    gp_kwargs: dict = option(
-        default_factory=dict, help="more keyword arguments of GPDynamics", cli=False
-    )
-    stop_on_success: bool = option(False, help="end the run at the first successful trial")
-    on_nonfinite: Literal["raise", "drop"] = option(
-        "raise", help="a NaN/inf real step: raise, or drop it and end the rollout there"
-    )
-    progress: bool = option(True, help="show a progress bar")
-
-
-class PILCO(RunDirMixin):
+class PILCO(PILCOCheckpoint):
     """PILCO: probabilistic inference for learning control, as a standalone trainer.
 
     Args:
@@ -276,12 +206,6 @@ class PILCO(RunDirMixin):
         self.env_steps = 0
         self._clock(None)
         self._open_run_dir(out_dir, cfg.to_dict(), title=f"PILCO on {env_id}", x_key="trial")
-
-    def _clock(self, last: dict[str, Any] | None) -> None:
-        # wall/cpu time of the run continue from the last row of a resumed run
-        last = last or {}
-        self._wall0 = time.perf_counter() - float(last.get("wall_time_s") or 0.0)
-        self._cpu0 = time.process_time() - float(last.get("cpu_time_s") or 0.0)
 
     @property
     def budget_done(self) -> int:
@@ -441,7 +365,8 @@ class PILCO(RunDirMixin):
         horizon = self.horizon if horizon is None else int(horizon)
         mean, cov = self.init_mean, self.init_cov
         means, covs, c_mean, c_var = [mean], [cov], [], []
-        cached = getattr(self.controller, "cached_weights", contextlib.nullcontext)
+        ctrl = self.controller
+        cached = ctrl.cached_weights if isinstance(ctrl, CachesWeights) else contextlib.nullcontext
         aug = augment_angles(mean, cov, self.angle_dims)[:2]
         with cached():
             for _ in range(horizon):
@@ -684,9 +609,7 @@ class PILCO(RunDirMixin):
             if self.on_nonfinite == "drop":
                 row["nonfinite_dropped"] = ep["nonfinite_dropped"]
             self._log(row)
-            if hasattr(bar, "set_postfix"):
-                bar.set_postfix(ret=f"{ep['return']:.2f}", J=f"{predicted:.2f}",
-                                ok=ep["success"])
+            bar.set_postfix(ret=f"{ep['return']:.2f}", J=f"{predicted:.2f}", ok=ep["success"])
             if stop and ep["success"]:
                 break
         return self
@@ -698,174 +621,8 @@ class PILCO(RunDirMixin):
         return {**super().summary(), "first_success_trial": first,
                 "setup_notes": self.setup.notes}
 
-    # ------------------------------------------------------------------ save / load
-    def _rng_state(self) -> dict[str, Any]:
-        """Every generator the run draws from (restored by :meth:`load`)."""
-        return {
-            "env_np_random": self.env.unwrapped.np_random.bit_generator.state,
-            "action_space": self.env.action_space.np_random.bit_generator.state,
-            "env_seed_pending": self._env_seed_pending,
-            "random_actions": self._rng.bit_generator.state,
-            "gp": self.gp._generator.get_state(),
-            "restarts": self._restart_generator.get_state(),
-        }
 
-    def _set_rng_state(self, state: dict[str, Any]) -> None:
-        self.env.unwrapped.np_random.bit_generator.state = state["env_np_random"]
-        self.env.action_space.np_random.bit_generator.state = state["action_space"]
-        self._env_seed_pending = state["env_seed_pending"]
-        self._rng.bit_generator.state = state["random_actions"]
-        self.gp._generator.set_state(state["gp"])
-        self._restart_generator.set_state(state["restarts"])
+def _tqdm(iterable: Sequence[int], **kwargs: Any) -> tqdm:
+    from tqdm.auto import tqdm as auto_tqdm
 
-    def save(self, path: str | os.PathLike[str]) -> Path:
-        """Save everything the run needs to continue as the same run to ``path``.
-
-        The config's dict, env id and seed, the GP's data and hyperparameters, the
-        controller, the rows, the counters and every generator state (the env's
-        ``np_random`` and action space, the random actions, the GP's subset draws, the
-        restarts). Arrays are stored as tensors and the rest as plain containers, written
-        atomically with :func:`torchrl_mbrl._common.serialization.save_checkpoint`, so :meth:`load`
-        reads the
-        file with ``torch.load(..., weights_only=True)`` and a failing write keeps the
-        previous file.
-        """
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        state = {
-            "config": self.config.to_dict(), "env_id": self.env_id, "seed": self.seed,
-            "controller_class": type(self.controller).__qualname__,
-            "controller": self.controller.state_dict(),
-            "gp": self.gp.get_state() if self.gp.is_fitted else None,
-            "inputs": _plain(self.inputs), "targets": _plain(self.targets),
-            "rows": _plain(self.history), "trial": self.trial, "env_steps": self.env_steps,
-            "rng": self._rng_state(),
-        }
-        return save_checkpoint(state, path, kind="pilco")
-
-    @classmethod
-    def load(
-        cls,
-        path: str | os.PathLike[str],
-        env: str | gym.Env | None = None,
-        *,
-        device: str | torch.device | None = None,
-        out_dir: str | os.PathLike[str] | None = None,
-        setup: PILCOSetup | None = None,
-        controller: torch.nn.Module | None = None,
-        **overrides: Any,
-    ) -> PILCO:
-        """Rebuild a trainer from :meth:`save` or a run directory (``env``: the saved id).
-
-        A run directory's checkpoint (``agent.pt``) resumes the run: the agent keeps writing
-        to that directory, and ``learn`` continues with every generator where the
-        checkpoint left it, so the run ends as an uninterrupted one would (bitwise on CPU).
-        A file gives an agent without a run directory unless ``out_dir`` is passed.
-
-        Args:
-            path: a run directory or a checkpoint file.
-            env: the env (id or instance; default: the saved env id, freshly made).
-
-        Keyword Args:
-            device: default CPU.
-            out_dir: where the loaded agent writes (default: the run directory ``path``).
-            setup: the :class:`PILCOSetup` of a custom env.
-            controller: the controller module of a run that used a custom one (its saved
-                parameters are loaded into it).
-            **overrides: config fields that change how the run continues (``progress``,
-                ``trials``, ``stop_on_success``, ...).
-
-        The file is read with ``torch.load(..., weights_only=True)``: it cannot run code.
-
-        Raises:
-            CheckpointError: a truncated/corrupt file, one that would need unpickling
-                arbitrary objects (files from before 0.1.0 held numpy arrays: re-create them),
-                another algorithm's file (the message names its loader), or one that lacks
-                what this version needs (files from before the config, 0.2: re-create them).
-        """
-        file = cls.checkpoint_file(path)
-        state = load_checkpoint(
-            file, kind="pilco", loader="PILCO.load",
-            required=("config", "env_id", "controller", "gp", "inputs", "targets", "rng"),
-        )
-        if out_dir is None and Path(path).is_dir():
-            out_dir = path
-        config = PILCOConfig.from_dict(state["config"]).replace(**overrides)
-        if config.controller not in ("rbf", "linear") and controller is None:
-            raise ValueError(
-                f"{file} was trained with a custom controller ({config.controller}): pass one "
-                "of that class as PILCO.load(..., controller=...)."
-            )
-        kwargs: dict[str, Any] = {} if controller is None else {"controller": controller}
-        agent = cls(
-            state["env_id"] if env is None else env, config, seed=state["seed"],
-            device="cpu" if device is None else device, setup=setup, **kwargs,
-        )
-        agent.config = config  # keep the saved controller name (a module passed is renamed)
-        agent.controller.load_state_dict(state["controller"])
-        if state["gp"] is not None:
-            agent.gp.load_state({k: (None if v is None else v.to(agent.device))
-                                 for k, v in state["gp"].items()})
-        agent.inputs = [np.asarray(t.numpy()) for t in state["inputs"]]
-        agent.targets = [np.asarray(t.numpy()) for t in state["targets"]]
-        agent.trial, agent.env_steps = int(state["trial"]), int(state["env_steps"])
-        agent._set_rng_state(state["rng"])
-        rows = [dict(r) for r in state["rows"]]
-        agent._open_run_dir(out_dir, config.to_dict(), title=f"PILCO on {agent.env_id}",
-                            x_key="trial", rows=rows)
-        agent._clock(rows[-1] if rows else None)
-        return agent
-
-
-def _tqdm(iterable: Sequence[int], **kwargs: Any):
-    from tqdm.auto import tqdm
-
-    return tqdm(iterable, dynamic_ncols=True, **kwargs)
-
-
-# ---------------------------------------------------------------------- CLI
-def _report(agent: PILCO) -> None:
-    print("trial  env_steps  return  success  predicted_cost  realised_cost")
-    for r in agent.history:
-        pred = r.get("predicted_cost")
-        pred_s = "-" if pred is None else f"{pred:.2f}"
-        print(f"{r['trial']:5d}  {r['env_steps']:9d}  {r['return']:6.2f}  "
-              f"{r.get('success')!s:7}  {pred_s:>14}  {r['realised_cost']:13.2f}")
-
-
-def cli_main(argv: Sequence[str] | None = None) -> int:
-    """``mbrl train pilco``: parse ``argv``, train (or resume), print the rows; exit code 0.
-
-    Flags: ``--env --seed --out --device --threads --resume`` plus one per
-    :class:`PILCOConfig` field (``--trials``, ``--opt-iters``, ``--stop-on-success``, ...);
-    the env id's preset is the starting point. Default ``--out``:
-    ``runs/pilco/<env>-s<seed>``.
-
-    Examples:
-        >>> cli_main(["--env", "Pendulum-v1", "--trials", "3", "--out", "runs/p",
-        ...           "--no-progress"])  # doctest: +SKIP
-        trial  env_steps  return  success  predicted_cost  realised_cost
-            0         40  ...
-        run directory: runs/p
-        0
-        >>> cli_main(["--resume", "runs/p", "--trials", "5"])  # two more trials  # doctest: +SKIP
-        0
-    """
-
-    def build(args: argparse.Namespace, config: PILCOConfig, out: Path) -> PILCO:
-        if config.trials < 1:
-            raise SystemExit("--trials must be >= 1")
-        return PILCO(args.env, config, seed=args.seed, device=args.device or "cpu",
-                     out_dir=out)
-
-    def resume(args: argparse.Namespace, run_dir: Path) -> PILCO:
-        # train_cli allows only the budget and --progress/--no-progress with --resume
-        extra = {} if getattr(args, "progress", None) is None else {"progress": args.progress}
-        return PILCO.load(run_dir, device=args.device, **extra)
-
-    return train_cli(
-        argv, prog="mbrl train pilco",
-        description="PILCO: GP dynamics, analytic moment matching, gradient policy search.",
-        config_cls=PILCOConfig, default_env=DEFAULT_ENV, budget_field="trials",
-        build=build, resume=resume, report=_report,
-    )
+    return auto_tqdm(iterable, dynamic_ncols=True, **kwargs)

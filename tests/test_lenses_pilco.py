@@ -45,7 +45,8 @@ class TestPILCOLensRows:
         with (Path(run.out_dir) / "progress.csv").open() as f:
             rows = list(csv.DictReader(f))
         assert _expected_keys() <= set(rows[0])
-        for row, logged in zip(rows[1:], run.history[1:]):
+        assert len(rows) == len(run.history) == 3  # the random rollout and two trials
+        for row, logged in zip(rows[1:], run.history[1:], strict=True):
             for key in _expected_keys():
                 assert math.isclose(float(row[key]), logged[key], rel_tol=1e-9), key
 
@@ -100,7 +101,8 @@ def test_lenses_do_not_change_the_run(run: PILCO, monkeypatch: pytest.MonkeyPatc
              for r in run.history]
     assert strip == [{k: v for k, v in r.items() if k not in TIMINGS}
                      for r in without.history]
-    for a, b in zip(run.controller.state_dict().values(), without.controller.state_dict().values()):
+    for a, b in zip(run.controller.state_dict().values(), without.controller.state_dict().values(),
+                    strict=True):
         assert torch.equal(a, b)
     rng_a, rng_b = run._rng_state(), without._rng_state()
     assert rng_a.keys() == rng_b.keys()

@@ -19,7 +19,7 @@ import pytest
 import torch
 
 from torchrl_mbrl._common.config import spawn_seeds
-from torchrl_mbrl.pilco import PILCO, GPDynamics, RBFController, get_setup
+from torchrl_mbrl.pilco import PILCO, GPDynamics, LinearController, RBFController, get_setup
 from torchrl_mbrl.pilco.trainer import SEED_STREAMS, PILCOConfig, cli_main
 
 # Tiny budgets: these tests check plumbing, not learning.
@@ -108,9 +108,12 @@ class TestPILCORun:
     def test_linear_controller_option(self) -> None:
         agent = PILCO("mbrl/CartPoleSwingUp-v0", seed=0, controller="linear", opt_iters=2,
                       progress=False, gp_kwargs={"fit_iters": 10})
+        assert type(agent.controller) is LinearController  # not the default RBF network
+        assert agent.config.controller == "linear"
         rows = agent.learn(1).history
         assert rows[-1]["trial"] == 1 and math.isfinite(rows[-1]["predicted_cost"])
         assert isinstance(agent.gp, GPDynamics)
+        assert type(agent.controller) is LinearController  # the policy search kept it
 
     def test_adam_optimizer_lowers_the_expected_cost(self) -> None:
         # Same random rollout and GP as the L-BFGS default; 15 Adam steps at the default

@@ -132,13 +132,26 @@ class TestControllers:
         torch.testing.assert_close(out, ctrl.pseudo_targets, atol=1e-5, rtol=0)
 
     def test_rbf_with_squash_uses_the_squash_moments(self) -> None:
-        mean, cov = _random_gaussian(3, seed=10, scale=0.2)
-        ctrl = RBFController(3, 1, num_basis=10, max_action=2.0, squash="sin3", seed=2)
+        # PILCO's RBF controller squashes the Gaussian projection of its pre-action: it
+        # treats (x, u~) as jointly Gaussian, N([mean, m_pre], [[cov, c_pre], [c_pre^T, s_pre]])
+        # (m_pre, s_pre, c_pre: checked against Monte Carlo in
+        # test_rbf_pre_action_matches_monte_carlo), and returns the moments of
+        # u = squash(u~) and Cov[x, u]. Independent computation: sample that joint Gaussian
+        # (NUM_SAMPLES = 200k), squash the samples, take the sample moments; the tolerances
+        # of _assert_moments (mean 1 % of max(|mean|, std), i.e. ~4.5 standard errors;
+        # cov and cross-cov 3 % in Frobenius norm). The pre-action's std (~0.4) puts sin3
+        # in its nonlinear range: its linearisation (3 u~) misses the cov by ~50 %.
+        mean, cov = _random_gaussian(3, seed=10, scale=0.4)
+        ctrl = RBFController(3, 1, num_basis=10, max_action=2.0, squash="sin3", seed=2,
+                             target_std=1.0, spread=1.0)
         with torch.no_grad():
             m_pre, s_pre, c_pre = ctrl.pre_moment_match(mean, cov)
-            mu, su, jac = ctrl.squash.moment_match(m_pre, s_pre)
-            mu2, su2, c2 = ctrl.moment_match(mean, cov)
-        torch.testing.assert_close((mu, su, c_pre @ jac), (mu2, su2, c2))
+            joint_mean = torch.cat([mean, m_pre])
+            joint_cov = torch.cat([torch.cat([cov, c_pre], 1), torch.cat([c_pre.T, s_pre], 1)])
+            z = _samples(joint_mean, joint_cov, seed=13)
+            x, pre_action = z[:, :3], z[:, 3:]
+            assert float(pre_action.std()) > 0.3  # the squash is not near-linear here
+            _assert_moments(ctrl.moment_match(mean, cov), _mc_moments(x, ctrl.squash(pre_action)))
 
     def test_bad_bounds_fail_early(self) -> None:
         with pytest.raises(ValueError, match="action bounds"):

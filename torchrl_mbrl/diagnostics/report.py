@@ -29,7 +29,8 @@ from pathlib import Path
 from typing import Any
 
 from torchrl_mbrl._common.serialization import atomic_write
-from torchrl_mbrl.diagnostics.lenses import LENS_KEYS, LENS_PREFIXES, OPEN_LOOP_HORIZONS
+from torchrl_mbrl.diagnostics.lenses import LENS_KEYS, LENS_PREFIXES
+from torchrl_mbrl.diagnostics.probes import OPEN_LOOP_HORIZONS
 from torchrl_mbrl.runs.run_dir import save_figure
 
 __all__ = ["LENS_PANELS", "lens_trends", "load_rows", "main", "report_run"]

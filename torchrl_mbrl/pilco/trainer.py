@@ -483,6 +483,9 @@ class PILCO(PILCOCheckpoint):
     ) -> dict[str, float]:
         """The three lenses' keys of a trial, computed before its rollout joins the data.
 
+        PILCO's pieces of the one lens orchestration
+        (:func:`~torchrl_mbrl.diagnostics.lenses.lens_row`):
+
         - fidelity/uncertainty on the rollout's transitions (the fresh data) under the GP
           that planned the trial: predictive mean and variance (latent + noise) of the state
           increments, in units of the training targets' std; the error ranks against the

@@ -1,7 +1,10 @@
-"""Sampling-based optimisers over action sequences: CEM (as in PETS) and iCEM.
+"""Sampling-based optimisers over action sequences: CEM (as in PETS) and iCEM, as objects.
 
-Both work in normalised action units ``[-1, 1]`` (the planner maps them to the env's
-bounds) and maximise a batched score function ``score_fn(u [B, N, H, A]) -> [B, N]``.
+:class:`~torchrl_mbrl.planners.PETSPlanner` is handed one (as mbrl-lib's
+``TrajectoryOptimizer`` is): every optimiser is a :class:`TrajectoryOptimizer` with one
+:meth:`~TrajectoryOptimizer.optimize`, and :func:`make_optimizer` builds one by name. Both
+work in normalised action units ``[-1, 1]`` (the planner maps them to the env's bounds) and
+maximise a batched score function ``score_fn(u [B, N, H, A]) -> [B, N]``.
 Samples always lie inside the bounds: Gaussian draws are mapped through the truncated
 normal's inverse CDF (a Gaussian copula, so iCEM's temporally correlated noise keeps its
 correlation), never clipped onto the bounds.
@@ -9,10 +12,12 @@ correlation), never clipped onto the bounds.
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 import math
 import warnings
 from collections.abc import Callable
+from typing import Any, ClassVar
 
 import torch
 
@@ -22,12 +27,18 @@ from torchrl_mbrl.planners.objectives import sanitize_scores
 _CFG = PlannerConfig()  # the keyword defaults (the PETS paper's) live there
 
 __all__ = [
+    "OPTIMIZERS",
     "CEMOptimizer",
     "ICEMOptimizer",
     "OptimResult",
+    "TrajectoryOptimizer",
     "colored_noise",
+    "make_optimizer",
     "truncated_normal",
 ]
+
+#: The optimisers :func:`make_optimizer` (and ``PETSPlanner(optimizer=<name>)``) builds.
+OPTIMIZERS = ("cem", "icem")
 
 ScoreFn = Callable[[torch.Tensor], torch.Tensor]
 
@@ -164,7 +175,62 @@ class OptimResult:
         return self.top_score_mean
 
 
-class CEMOptimizer:
+class TrajectoryOptimizer(abc.ABC):
+    """What :class:`~torchrl_mbrl.planners.PETSPlanner` asks of an action-sequence optimiser.
+
+    An optimiser maximises a batched score over sequences ``[H, A]`` in normalised units
+    ``[-1, 1]``, ``B`` independent problems at once, in one :meth:`optimize` call. Between
+    calls the planner keeps the previous call's top candidates; an optimiser that reuses
+    them (iCEM) says how in :meth:`carry_over` and :meth:`restart_carry_over`.
+
+    Attributes:
+        name (str): the optimiser's name (``PETSPlanner.settings()["optimizer"]``).
+        action_dim (int): ``A``.
+        horizon (int): ``H``.
+        init_std (float): the proposal std each call starts from (normalised units).
+        generator (torch.Generator, optional): every draw goes through it; a planner handed
+            an optimiser without one sets its own.
+    """
+
+    name: ClassVar[str]
+    action_dim: int
+    horizon: int
+    init_std: float
+    generator: torch.Generator | None
+
+    @abc.abstractmethod
+    def optimize(
+        self,
+        score_fn: ScoreFn,
+        init_mean: torch.Tensor,
+        init_std: torch.Tensor | None = None,
+        prev_top: torch.Tensor | None = None,
+    ) -> OptimResult:
+        """Maximise ``score_fn`` (``u [B, N, H, A] -> [B, N]``) from ``init_mean`` ``[B, H, A]``;
+        ``prev_top`` ``[B, K, H, A]`` is :meth:`carry_over`'s output (or ``None``)."""
+
+    @abc.abstractmethod
+    def settings(self) -> dict[str, Any]:
+        """The constructor settings (JSON-friendly) that rebuild this optimiser."""
+
+    @abc.abstractmethod
+    def evaluations_per_call(self) -> int:
+        """Candidate sequences scored per call and batch row."""
+
+    def carry_over(self, top: torch.Tensor) -> torch.Tensor | None:
+        """The previous call's top candidates ``[B, K, H, A]`` made ready to join this call
+        (``prev_top`` of :meth:`optimize`); ``None`` (default): nothing is carried over."""
+        del top
+        return None
+
+    def restart_carry_over(self, top: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        """``top`` ``[B, K, H, A]`` with the rows flagged in bool ``rows`` ``[B]`` (episode
+        starts) replaced by fresh ones; default: unchanged (nothing is carried over)."""
+        del rows
+        return top
+
+
+class CEMOptimizer(TrajectoryOptimizer):
     """The cross-entropy method as used by PETS, over ``[B]`` independent problems at once.
 
     Each iteration draws ``num_candidates`` sequences from a diagonal Gaussian truncated to
@@ -199,6 +265,8 @@ class CEMOptimizer:
         >>> res.solution.shape, bool((res.solution - 0.3).abs().max() < 0.1)
         (torch.Size([1, 5, 1]), True)
     """
+
+    name = "cem"
 
     def __init__(
         self,
@@ -357,6 +425,19 @@ class CEMOptimizer:
         """Candidate sequences scored per call and batch row."""
         return self.num_candidates * self.optim_steps
 
+    def settings(self) -> dict[str, Any]:
+        """The constructor settings (JSON-friendly) that rebuild this optimiser."""
+        return dict(
+            planning_horizon=self.horizon,
+            optim_steps=self.optim_steps,
+            num_candidates=self.num_candidates,
+            top_k=self.top_k,
+            alpha=self.alpha,
+            init_std=self.init_std,
+            min_std=self.min_std,
+            return_mode=self.return_mode,
+        )
+
 
 class ICEMOptimizer(CEMOptimizer):
     """Improved CEM (Pinneri et al., 2020): same interface as :class:`CEMOptimizer`, plus
@@ -387,6 +468,8 @@ class ICEMOptimizer(CEMOptimizer):
         >>> res.solution.shape, res.num_evaluated < 64 * 3
         (torch.Size([2, 5, 1]), True)
     """
+
+    name = "icem"
 
     def __init__(
         self,
@@ -433,6 +516,26 @@ class ICEMOptimizer(CEMOptimizer):
         centre = torch.zeros_like(top[:, 0])
         tail = self.sample(centre, torch.full_like(centre, self.init_std), top.shape[1])
         return torch.cat([top[:, :, 1:], tail[:, :, -1:]], dim=2)
+
+    def carry_over(self, top: torch.Tensor) -> torch.Tensor:
+        """The previous time step's top candidates, shifted (:meth:`shift_top_candidates`)."""
+        return self.shift_top_candidates(top)
+
+    def restart_carry_over(self, top: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        """Rows at an episode start get fresh draws from the initial proposal (centre of the
+        bounds, ``init_std``) instead of the previous episode's top candidates."""
+        centre = torch.zeros_like(top[:, 0])
+        fresh = self.sample(centre, torch.full_like(centre, self.init_std), top.shape[1])
+        return torch.where(rows[:, None, None, None], fresh, top)
+
+    def settings(self) -> dict[str, Any]:
+        """The constructor settings (JSON-friendly) that rebuild this optimiser."""
+        return dict(
+            super().settings(),
+            beta=self.beta,
+            population_decay=self.population_decay,
+            keep_top_fraction=self.keep_top_fraction,
+        )
 
     def shift_elites(self, elites: torch.Tensor) -> torch.Tensor:
         """Deprecated alias of :meth:`shift_top_candidates`."""
@@ -491,6 +594,62 @@ class ICEMOptimizer(CEMOptimizer):
         """Candidate sequences scored per call and batch row (with carried-over ones)."""
         kept = self.num_kept
         return sum(self.population(i) + kept for i in range(self.optim_steps)) + 1
+
+
+def make_optimizer(
+    name: str,
+    action_dim: int,
+    planning_horizon: int = _CFG.planning_horizon,
+    *,
+    optim_steps: int = _CFG.optim_steps,
+    num_candidates: int = _CFG.num_candidates,
+    top_k: int = _CFG.top_k,
+    alpha: float = _CFG.alpha,
+    init_std: float = _CFG.init_std,
+    min_std: float = _CFG.min_std,
+    return_mode: str | None = _CFG.return_mode,
+    beta: float = _CFG.beta,
+    population_decay: float = _CFG.population_decay,
+    keep_top_fraction: float = _CFG.keep_top_fraction,
+    generator: torch.Generator | None = None,
+    device: torch.device | str | None = None,
+) -> TrajectoryOptimizer:
+    """The optimiser ``name`` (one of :data:`OPTIMIZERS`) from flat settings.
+
+    The settings are :class:`~torchrl_mbrl.planners.PlannerConfig`'s (its defaults are these);
+    iCEM's ``beta``, ``population_decay`` and ``keep_top_fraction`` are ignored by CEM.
+    ``return_mode=None`` is each optimiser's own default (``"mean"`` for CEM, ``"best"`` for
+    iCEM).
+
+    Examples:
+        >>> opt = make_optimizer("icem", 1, 5, num_candidates=16, top_k=4)
+        >>> type(opt).__name__, opt.return_mode, opt.settings()["planning_horizon"]
+        ('ICEMOptimizer', 'best', 5)
+    """
+    if name not in OPTIMIZERS:
+        raise ValueError(f"optimizer must be 'cem' or 'icem', got {name!r}.")
+    common = dict(
+        num_candidates=num_candidates,
+        top_k=top_k,
+        optim_steps=optim_steps,
+        alpha=alpha,
+        init_std=init_std,
+        min_std=min_std,
+        generator=generator,
+        device=device,
+    )
+    if name == "cem":
+        return CEMOptimizer(action_dim, planning_horizon, return_mode=return_mode or "mean",
+                            **common)
+    return ICEMOptimizer(
+        action_dim,
+        planning_horizon,
+        return_mode=return_mode or "best",
+        beta=beta,
+        population_decay=population_decay,
+        keep_top_fraction=keep_top_fraction,
+        **common,
+    )
 
 
 def _renamed(given: dict, old: str, new: str) -> object:

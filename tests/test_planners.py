@@ -120,21 +120,54 @@ class TestParticleObjective:
 
     def test_values(self):
         r = self.RETURNS
+        # hand-worked: means 5, 6, 7.5; population stds 0, sqrt(18/4), sqrt(475/4)
         torch.testing.assert_close(ParticleObjective("mean")(r), torch.tensor([5.0, 6.0, 7.5]))
         torch.testing.assert_close(
+            ParticleObjective("mean_std", risk_coef=1.0)(r),
+            torch.tensor([5.0, 6.0 - 4.5**0.5, 7.5 - 118.75**0.5]),
+        )
+        torch.testing.assert_close(  # [1, 3]: mean 2, std 1; [0, 4]: mean 2, std 2
+            ParticleObjective("mean_std", risk_coef=0.5)(torch.tensor([[1.0, 3.0], [0.0, 4.0]])),
+            torch.tensor([1.5, 1.0]),
+        )
+        # cvar: the mean of the worst ceil(level * 4) returns
+        torch.testing.assert_close(
             ParticleObjective("cvar", cvar_level=0.5)(r), torch.tensor([5.0, 4.5, 0.0])
+        )
+        torch.testing.assert_close(
+            ParticleObjective("cvar", cvar_level=0.25)(r), torch.tensor([5.0, 3.0, -10.0])
+        )
+        torch.testing.assert_close(  # ceil(0.3 * 4) = 2
+            ParticleObjective("cvar", cvar_level=0.3)(r), torch.tensor([5.0, 4.5, 0.0])
         )
         torch.testing.assert_close(ParticleObjective("worst")(r), torch.tensor([5.0, 3.0, -10.0]))
         torch.testing.assert_close(
             ParticleObjective("cvar", cvar_level=1.0)(r), ParticleObjective("mean")(r)
         )
-        torch.testing.assert_close(
-            ParticleObjective("cvar", cvar_level=0.01)(r), ParticleObjective("worst")(r)
-        )
-        std = r.std(dim=-1, correction=0)
-        torch.testing.assert_close(
-            ParticleObjective("mean_std", risk_coef=2.0)(r), r.mean(-1) - 2.0 * std
-        )
+
+    @pytest.mark.parametrize("kind, kwargs", [
+        ("mean", {}), ("mean_std", {"risk_coef": 0.7}), ("mean_std", {"risk_coef": -1.3}),
+        ("cvar", {"cvar_level": 0.2}), ("cvar", {"cvar_level": 0.65}), ("worst", {}),
+    ])
+    def test_values_match_a_plain_python_loop(self, kind, kwargs):
+        import statistics
+
+        returns = torch.randn(3, 5, 7, generator=torch.Generator().manual_seed(0),
+                              dtype=torch.float64)  # [B, N, P]
+
+        def reference(row: list[float]) -> float:
+            if kind == "mean":
+                return statistics.fmean(row)
+            if kind == "mean_std":
+                return statistics.fmean(row) - kwargs["risk_coef"] * statistics.pstdev(row)
+            if kind == "cvar":
+                tail = sorted(row)[: max(1, math.ceil(kwargs["cvar_level"] * len(row) - 1e-9))]
+                return statistics.fmean(tail)
+            return min(row)
+
+        expected = [[reference(row) for row in cand] for cand in returns.tolist()]
+        torch.testing.assert_close(ParticleObjective(kind, **kwargs)(returns),
+                                   torch.tensor(expected, dtype=torch.float64))
 
     def test_epistemic_penalty_and_bonus(self):
         # same mean; candidate 0's two members disagree (member means 1 and 9), 1's agree.
@@ -458,10 +491,18 @@ class TestPETSPlanner:
     def test_seeded_planner_is_deterministic(self):
         env = small_model_env()
         obs = TensorDict({"observation": torch.tensor([0.0, 0.1, 0.0, 0.0])}, [])
-        a1 = small_planner(env, seed=3)(obs.clone())["action"]
+        p1 = small_planner(env, seed=3)
+        a1 = p1(obs.clone())["action"]
         env2 = small_model_env()
-        a2 = small_planner(env2, seed=3)(obs.clone())["action"]
-        torch.testing.assert_close(a1, a2)
+        p2 = small_planner(env2, seed=3)
+        a2 = p2(obs.clone())["action"]
+        torch.testing.assert_close(a1, a2, rtol=0, atol=0)
+        assert torch.equal(p1.last_plan, p2.last_plan)
+        # another seed (same model, same model env seed) plans something else
+        p3 = small_planner(small_model_env(), seed=4)
+        a3 = p3(obs.clone())["action"]
+        assert not torch.equal(p3.last_plan, p1.last_plan)
+        assert not torch.equal(a3, a1)
 
 
 class TestTopCandidatesRename:

@@ -64,15 +64,19 @@ def planner(env: EnvBase, **kwargs) -> PETSPlanner:
     return PETSPlanner(env, **{**settings, **kwargs})
 
 
-def test_discounted_rewards_and_terminal_value_sum_exactly() -> None:
-    p = planner(LineEnv(reward=1.0), terminal_value=lambda s: torch.full(s.shape[:-1], 10.0),
-                discount=0.5)
+@pytest.mark.parametrize("transformed", [False, True])
+def test_discounted_rewards_and_terminal_value_sum_exactly(transformed: bool) -> None:
+    # Hand-worked, H = 3, r = 1, gamma = 0.5, V = 8: 1 + 0.5 + 0.25 + 0.5**3 * 8 = 2.75.
+    # A planner ignoring the discount gets 3 + 8 = 11 (rewards only: 4, value only: 9.75),
+    # one ignoring the value 1.75, one discounting the value by gamma**(H-1) 3.75.
+    env = LineEnv(reward=1.0)
+    env = TransformedEnv(env, StepCounter()) if transformed else env
+    p = planner(env, terminal_value=lambda s: torch.full(s.shape[:-1], 8.0), discount=0.5)
     returns, _ = p.particle_returns(torch.zeros(1, 1), torch.zeros(1, 1, 3, 1))
-    # 1 + 0.5 + 0.25 + 0.5**3 * 10
-    torch.testing.assert_close(returns, torch.full((1, 1, 2), 3.0))
+    torch.testing.assert_close(returns, torch.full((1, 1, 2), 2.75))
     baseline = planner(LineEnv(reward=1.0))
     returns, _ = baseline.particle_returns(torch.zeros(1, 1), torch.zeros(1, 1, 3, 1))
-    torch.testing.assert_close(returns, torch.full((1, 1, 2), 3.0 - 1.75 + 1.75))  # 1+1+1
+    torch.testing.assert_close(returns, torch.full((1, 1, 2), 3.0))  # 1 + 1 + 1
 
 
 def test_terminated_particles_get_no_terminal_value() -> None:

@@ -545,3 +545,117 @@ class TestTopCandidatesRename:
                            generator=torch.Generator().manual_seed(0))
         draws = opt.sample(torch.zeros(4, 3, 2), torch.full((4, 3, 2), 0.5), 6)
         assert draws.shape == (4, 6, 3, 2) and draws.abs().max() <= 1.0
+
+
+# --------------------------------------------------------------------------------------------
+class TestPlannerObjects:
+    """PETSPlanner(model_env, optimizer, objective): objects in, as mbrl-lib's agents take them."""
+
+    OBS = TensorDict({"observation": torch.tensor([0.0, 0.1, 0.0, 0.0])}, [])
+
+    @pytest.mark.parametrize("name", ["cem", "icem"])
+    def test_objects_plan_what_the_flat_keywords_plan(self, name):
+        from torchrl_mbrl.planners import make_optimizer
+
+        flat = small_planner(small_model_env(), optimizer=name, objective="cvar",
+                             cvar_level=0.5)
+        opt = make_optimizer(name, 1, 5, optim_steps=2, num_candidates=16, top_k=4)
+        objects = PETSPlanner(small_model_env(), opt, ParticleObjective("cvar", cvar_level=0.5),
+                              num_particles=4, seed=0)
+        assert objects.optimizer is opt and opt.generator is objects.generator
+        assert objects.settings() == flat.settings()
+        for _ in range(3):  # warm-started calls (iCEM carries its top candidates over)
+            a, b = flat(self.OBS.clone())["action"], objects(self.OBS.clone())["action"]
+            assert torch.equal(a, b) and torch.equal(flat.last_plan, objects.last_plan)
+        assert objects.planning_horizon == 5 and objects.num_candidates == 16
+
+    def test_a_custom_optimizer_plugs_in(self):
+        from torchrl_mbrl.planners import OptimResult, TrajectoryOptimizer
+
+        class RandomShooting(TrajectoryOptimizer):
+            name = "random_shooting"
+
+            def __init__(self, action_dim, horizon, num_candidates):
+                self.action_dim, self.horizon, self.init_std = action_dim, horizon, 1.0
+                self.num_candidates, self.generator = num_candidates, None
+
+            def optimize(self, score_fn, init_mean, init_std=None, prev_top=None):
+                b = init_mean.shape[0]
+                u = 2 * torch.rand(b, self.num_candidates, self.horizon, self.action_dim,
+                                   generator=self.generator) - 1
+                scores = score_fn(u)
+                best = scores.argmax(1)
+                top = u[torch.arange(b), best]
+                return OptimResult(mean=top, std=torch.ones_like(top), best=top,
+                                   best_score=scores.max(1).values, top_candidates=top[:, None],
+                                   solution=top, num_evaluated=self.num_candidates,
+                                   top_score_mean=scores.max(1).values)
+
+            def settings(self):
+                return dict(planning_horizon=self.horizon, optim_steps=1,
+                            num_candidates=self.num_candidates, top_k=1, alpha=0.0,
+                            init_std=1.0, min_std=1.0, return_mode="best")
+
+            def evaluations_per_call(self):
+                return self.num_candidates
+
+        env = double_integrator(low=-1.0, high=1.0)
+        planner = PETSPlanner(env, RandomShooting(1, 5, 64), num_particles=1, seed=0)
+        action = planner(TensorDict({"observation": torch.tensor([-1.0, 0.0])}, []))["action"]
+        assert float(action) > 0.0  # pushes towards the origin
+        assert planner.settings()["optimizer"] == "random_shooting"
+        assert planner.last_info["model_rows"] == 64 * 5
+
+    def test_refusals(self):
+        env = double_integrator()
+        cem = CEMOptimizer(1, 5, num_candidates=16, top_k=4)
+        with pytest.raises(TypeError, match=r"unexpected keyword.*horizon"):
+            PETSPlanner(env, horizon=5)
+        with pytest.raises(TypeError, match="settings of the optimizer"):
+            PETSPlanner(env, cem, planning_horizon=5)
+        with pytest.raises(TypeError, match="settings of the objective"):
+            PETSPlanner(env, cem, ParticleObjective("cvar"), cvar_level=0.5)
+        seeded = CEMOptimizer(1, 5, num_candidates=16, top_k=4,
+                              generator=torch.Generator().manual_seed(0))
+        with pytest.raises(ValueError, match="own generator"):
+            PETSPlanner(env, seeded, seed=1)
+        with pytest.raises(ValueError, match="2-dim actions"):
+            PETSPlanner(env, CEMOptimizer(2, 5, num_candidates=16, top_k=4))
+
+
+class TestParticleRollout:
+    def test_fast_and_tensordict_paths_agree(self):
+        from torchrl.envs import StepCounter, TransformedEnv
+
+        from torchrl_mbrl.planners import ParticleRollout
+
+        base = small_model_env(propagation="expectation")  # deterministic: both paths agree
+        fast = ParticleRollout(base, num_particles=3)
+        via_td = ParticleRollout(TransformedEnv(base, StepCounter()), num_particles=3)
+        assert (fast.path, via_td.path) == ("step_tensors", "rollout")
+        obs = torch.randn(2, 4, generator=torch.Generator().manual_seed(0)) * 0.1
+        actions = 6 * torch.rand(2, 5, 4, 1, generator=torch.Generator().manual_seed(1)) - 3
+        outs = [r(obs, actions, propagation="expectation", discount=0.9,
+                  generator=torch.Generator().manual_seed(2),
+                  terminal_value=lambda s: s[:, 0]) for r in (fast, via_td)]
+        for key in ("returns", "final_state", "done", "terminal", "members"):
+            torch.testing.assert_close(getattr(outs[0], key), getattr(outs[1], key))
+        assert outs[0].returns.shape == (2, 5, 3) and outs[0].model_rows == 2 * 5 * 3 * 4
+        with pytest.raises(ValueError, match="step_tensors"):
+            via_td(obs, actions, propagation="expectation", generator=None, record=True)
+
+    def test_record_keeps_every_step(self):
+        from torchrl_mbrl.planners import ParticleRollout
+
+        env = double_integrator()
+        rollout = ParticleRollout(env, num_particles=2)
+        obs = torch.tensor([[1.0, 0.0]])
+        actions = torch.full((1, 1, 3, 1), 0.5)
+        out = rollout(obs, actions, propagation="tsinf", generator=None, record=True,
+                      discount=0.5)
+        assert out.states.shape == (1, 1, 2, 4, 2) and out.rewards.shape == (1, 1, 2, 3)
+        torch.testing.assert_close(out.states[..., 0, :], obs.expand(1, 1, 2, 2))
+        torch.testing.assert_close(out.states[..., -1, :], out.final_state)
+        # the recorded rewards are undiscounted; the return is their discounted sum
+        weights = torch.tensor([1.0, 0.5, 0.25])
+        torch.testing.assert_close(out.returns, (out.rewards * weights).sum(-1))

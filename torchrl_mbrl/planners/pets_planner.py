@@ -288,7 +288,7 @@ class PETSPlanner(MPCPlannerBase):
                     "keep_elites_fraction is deprecated; use keep_top_fraction (CEM's top "
                     "candidates, not the ensemble's elite members).",
                     DeprecationWarning,
-                    stacklevel=4,
+                    stacklevel=3,
                 )
                 settings["keep_top_fraction"] = old
         opt_settings = {k: v for k, v in settings.items() if k in _OPTIMIZER_SETTINGS}

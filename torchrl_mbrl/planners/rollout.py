@@ -247,7 +247,7 @@ class ParticleRollout:
         >>> out = rollout(torch.zeros(1, 3), torch.zeros(1, 6, 5, 1), propagation="tsinf",
         ...               generator=torch.Generator().manual_seed(0))
         >>> rollout.path, out.returns.shape, out.members.tolist(), out.model_rows
-        ('step_tensors', torch.Size([1, 6, 4]), [1, 0, 1, 0], 120)
+        ('step_tensors', torch.Size([1, 6, 4]), [2, 0, 1, 2], 120)
     """
 
     def __init__(

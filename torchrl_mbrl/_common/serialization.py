@@ -12,6 +12,7 @@ containers (dict, list, tuple, str, int, float, bool, None).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import os
 import pickle
@@ -25,11 +26,13 @@ import torch
 
 __all__ = [
     "CheckpointError",
+    "ZipDiagnosis",
     "atomic_open",
     "atomic_write",
     "check_writable",
     "checkpoint_kind",
     "checkpoint_version",
+    "diagnose_zip",
     "load_checkpoint",
     "save_checkpoint",
 ]
@@ -218,16 +221,92 @@ def _reason(err: Exception) -> str:
     return lines[0] if lines else type(err).__name__
 
 
-def _verify_zip(path: Path, size: int) -> None:
-    # torch.load does not check the CRCs of tensor entries: a flipped byte would load as a
-    # silently wrong weight. Reading the archive once with zipfile checks every entry.
+@dataclasses.dataclass(frozen=True)
+class ZipDiagnosis:
+    """What :func:`diagnose_zip` found in a file (torch files and SB3 agent zips are zips).
+
+    Attributes:
+        size (int): bytes on disk.
+        layout (str): ``"agent"`` (SB3's ``data`` entry), ``"torch"`` (a ``torch.save``
+            archive), ``"embedded"`` (only an archive inside the file was found: the outer zip
+            lost its end, i.e. it was truncated), ``"other"`` (another zip) or ``"none"`` (not
+            a readable zip).
+        names (tuple of str): the entries (empty when not readable).
+        stored_bytes (int): the entries' compressed sizes, summed.
+        damaged (str or None): the first entry whose CRC does not match.
+        open_error (Exception or None): why the file is not a readable zip.
+        test_error (Exception or None): what reading the entries raised (a damaged header).
+    """
+
+    size: int
+    layout: str
+    names: tuple[str, ...] = ()
+    stored_bytes: int = 0
+    damaged: str | None = None
+    open_error: Exception | None = None
+    test_error: Exception | None = None
+
+    @property
+    def error(self) -> Exception | None:
+        """The first error met: opening the zip, else reading its entries."""
+        return self.open_error if self.open_error is not None else self.test_error
+
+
+def diagnose_zip(path: str | os.PathLike[str]) -> ZipDiagnosis:
+    """Read a zip file once: its layout, entries and the first damaged one (never raises for a
+    bad file; callers turn the diagnosis into a message naming the fix).
+
+    ``torch.load`` does not check the CRCs of tensor entries (a flipped byte would load as a
+    silently wrong weight): this reads every entry.
+
+    Args:
+        path (str or Path): the file (must exist).
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> p = pathlib.Path(tempfile.mkdtemp()) / "t.pt"
+        >>> torch.save({"w": torch.zeros(2)}, p)
+        >>> d = diagnose_zip(p)
+        >>> d.layout, d.damaged, d.error
+        ('torch', None, None)
+        >>> _ = p.write_bytes(p.read_bytes()[:100])
+        >>> diagnose_zip(p).layout
+        'none'
+    """
+    size = Path(path).stat().st_size
     try:
-        with zipfile.ZipFile(path) as zf:
-            bad = zf.testzip()
-    except (zipfile.BadZipFile, OSError, EOFError):
+        archive = zipfile.ZipFile(path)
+    except Exception as err:
+        return ZipDiagnosis(size, "none", open_error=err)
+    with archive:
+        infos = archive.infolist()
+        names = tuple(info.filename for info in infos)
+        stored = sum(info.compress_size for info in infos)
+        # ZipFile locates the last end-of-archive record; when the file was cut inside one of
+        # its entries that are zips themselves, that is the inner archive's, which starts
+        # mid-file
+        if infos and min(info.header_offset for info in infos) > 0:
+            layout = "embedded"
+        elif "data" in names:
+            layout = "agent"
+        elif any(name.endswith("/data.pkl") for name in names):
+            layout = "torch"
+        else:
+            layout = "other"
+        try:
+            damaged = archive.testzip()
+        except Exception as err:
+            return ZipDiagnosis(size, layout, names, stored, test_error=err)
+    return ZipDiagnosis(size, layout, names, stored, damaged)
+
+
+def _verify_zip(path: Path, size: int) -> None:
+    # a torch file's CRCs, checked before torch.load (which does not check them)
+    found = diagnose_zip(path)
+    err = found.error
+    if isinstance(err, (zipfile.BadZipFile, OSError, EOFError)):
         return  # not a zip (legacy or crafted pickle, cut short): torch.load reports it
-    except Exception as err:  # a damaged entry header fails inside zipfile itself
-        bad = f"? ({err})"
+    bad = f"? ({err})" if err is not None else found.damaged  # a damaged entry header
     if bad is not None:
         raise CheckpointError(
             f"{str(path)!r} is truncated or corrupt: zip entry {bad!r} is damaged (its CRC does "
@@ -239,23 +318,19 @@ def _diagnose(path: Path, size: int) -> str:
     # torch files are zip archives: name what is missing or damaged in terms a user can act on.
     if size == 0:
         return "the file is empty (0 bytes)"
-    try:
-        with zipfile.ZipFile(path) as zf:
-            expected = sum(i.compress_size for i in zf.infolist())
-            bad = zf.testzip()
-            if bad is not None:
-                return f"zip entry {bad!r} is damaged ({size} bytes on disk)"
-            names = zf.namelist()
-            if not any(n.endswith("data.pkl") for n in names):
-                return f"zip entry 'data.pkl' is missing ({size} bytes on disk)"
-            return f"{size} bytes on disk, entries hold {expected} bytes"
-    except zipfile.BadZipFile:
+    found = diagnose_zip(path)
+    if isinstance(found.error, zipfile.BadZipFile):
         return (
             f"{size} bytes on disk and no zip end record: the file was cut short (an "
             "interrupted copy or a full disk) or is not a torch file"
         )
-    except Exception as err:  # a damaged entry header fails inside zipfile itself
-        return f"{size} bytes on disk, zip entries unreadable ({err})"
+    if found.error is not None:  # a damaged entry header fails inside zipfile itself
+        return f"{size} bytes on disk, zip entries unreadable ({found.error})"
+    if found.damaged is not None:
+        return f"zip entry {found.damaged!r} is damaged ({size} bytes on disk)"
+    if not any(n.endswith("data.pkl") for n in found.names):
+        return f"zip entry 'data.pkl' is missing ({size} bytes on disk)"
+    return f"{size} bytes on disk, entries hold {found.stored_bytes} bytes"
 
 
 _LOADERS = {

@@ -1,4 +1,8 @@
-"""MBPO's model pool and the mixed view that samples it beside the user's real replay buffer."""
+"""MBPO's mixed view: the user's real replay buffer and the model pool, sampled as one.
+
+:class:`ModelPool` lives in :mod:`torchrl_mbrl.data.pool` (re-exported here);
+:func:`real_transitions` reads the transitions stored in any SB3 replay buffer.
+"""
 
 from __future__ import annotations
 
@@ -7,308 +11,72 @@ from typing import Any
 
 import numpy as np
 import torch as th
-from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.preprocessing import get_obs_shape
 from stable_baselines3.common.type_aliases import DictReplayBufferSamples, ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
 
-from torchrl_mbrl._common.serialization import load_checkpoint, save_checkpoint
+from torchrl_mbrl.data.pool import ModelPool, real_batch_size
+from torchrl_mbrl.models.branches import obs_map
 
-__all__ = ["MixedReplayBuffer", "ModelPool"]
+__all__ = ["MixedReplayBuffer", "ModelPool", "num_real", "real_indices", "real_transitions"]
 
 Obs = th.Tensor | dict[str, th.Tensor]
 
-_POOL_KIND = "mbpo_model_pool"
+
+def num_real(rb: ReplayBuffer | None) -> int:
+    """:return: The number of real transitions stored (over all envs; 0 without a buffer)"""
+    return 0 if rb is None else int(rb.size() * rb.n_envs)
 
 
-def _obs_map(fn: Any, *obs: Any) -> Any:
-    """Apply ``fn`` to a tensor observation or to each key of dict observations."""
-    if isinstance(obs[0], dict):
-        return {k: fn(*(o[k] for o in obs)) for k in obs[0]}
-    return fn(*obs)
-
-
-def _take(obs: Any, idx: th.Tensor | np.ndarray | int | list[int]) -> Any:
-    """Rows ``idx`` of a tensor/array observation or of each key of a dict observation."""
-    if isinstance(obs, dict):
-        return {k: v[idx] for k, v in obs.items()}
-    return obs[idx]
-
-
-class ModelPool:
+def real_indices(rb: ReplayBuffer, steps: int | None = None) -> np.ndarray:
     """
-    Ring buffer of model-generated (branch) transitions, as torch tensors on ``device``.
+    Buffer positions of the stored env steps, oldest first.
 
-    Observations keep the layout SB3's buffers give them (``[capacity, *obs_shape]``, one tensor
-    per key for a ``Dict`` space), so a pool row and a real row concatenate into one SAC
-    minibatch. Actions are in the [-1, 1] buffer scale, ``[capacity, action_dim]``. Rows carry
-    the task's (or the learned) termination as ``done`` and never a timeout: a branch cut by the
-    rollout length bootstraps.
-
-    :meth:`add` refuses rows with a non-finite value (they are dropped and counted, never
-    stored). :meth:`save` / :meth:`load` write and read the pool with
-    :func:`torchrl_mbrl._common.serialization.save_checkpoint` (``weights_only`` loading: nothing
-    is unpickled).
-
-    :param observation_space: The env's observation space (``Box``, ``MultiBinary`` or ``Dict``)
-    :param action_dim: Flat action size
-    :param capacity: Number of transitions held (default 0; MBPO resizes it)
-    :param device: PyTorch device of the stored tensors (CPU default)
+    :param rb: An SB3 replay buffer (any subclass)
+    :param steps: Only the newest this many env steps (default: all)
+    :return: Positions ``[T]`` along the buffer's first axis (without the one whose
+        observation was overwritten, under ``optimize_memory_usage`` with a full buffer)
     """
+    size = rb.size()
+    if steps is None:
+        idx = np.arange(size)
+    else:
+        steps = min(int(steps), size)
+        idx = np.arange(rb.pos - steps, rb.pos) % rb.buffer_size
+    if rb.optimize_memory_usage and rb.full:
+        idx = idx[idx != rb.pos]  # its observation was overwritten by the newest next_obs
+    return idx
 
-    def __init__(
-        self,
-        observation_space: spaces.Space,
-        action_dim: int,
-        capacity: int = 0,
-        device: th.device | str = "cpu",
-    ) -> None:
-        self.observation_space = observation_space
-        self.obs_shape = get_obs_shape(observation_space)
-        self.action_dim = int(action_dim)
-        self.device = th.device(device)
-        self.capacity = 0
-        self.pos = 0
-        self.full = False
-        self._allocate(int(capacity))
 
-    # --- storage ---------------------------------------------------------------------------
-    def _obs_dtype(self, key: str | None) -> th.dtype:
-        space = self.observation_space[key] if key is not None else self.observation_space
-        return th.uint8 if space.dtype == np.uint8 else th.float32
+def real_transitions(
+    rb: ReplayBuffer, steps: int | None = None
+) -> tuple[Any, np.ndarray, Any, np.ndarray, np.ndarray]:
+    """
+    The transitions stored in an SB3 replay buffer, flattened over envs.
 
-    def _empty_obs(self, capacity: int) -> Obs:
-        if isinstance(self.obs_shape, dict):
-            return {
-                k: th.zeros((capacity, *shape), dtype=self._obs_dtype(k), device=self.device)
-                for k, shape in self.obs_shape.items()
-            }
-        return th.zeros(
-            (capacity, *self.obs_shape), dtype=self._obs_dtype(None), device=self.device
-        )
+    :param rb: An SB3 replay buffer (any subclass)
+    :param steps: Only the newest this many env steps (default: all)
+    :return: ``(obs, action, next_obs, reward [N], terminated [N])``: observations
+        ``[N, *obs_shape]`` (a dict of them for Dict spaces), actions ``[N, a]`` in the
+        [-1, 1] scale, ``terminated = dones * (1 - timeouts)`` (truncations are not
+        terminations); rows ``t * n_envs + e``
+    """
+    idx = real_indices(rb, steps)
+    n = len(idx) * rb.n_envs
 
-    def _allocate(self, capacity: int) -> None:
-        if capacity < 0:
-            raise ValueError(f"capacity must be >= 0, got {capacity}.")
-        kw: dict[str, Any] = {"device": self.device, "dtype": th.float32}
-        self.capacity = capacity
-        self.observations = self._empty_obs(capacity)
-        self.next_observations = self._empty_obs(capacity)
-        self.actions = th.zeros((capacity, self.action_dim), **kw)
-        self.rewards = th.zeros((capacity,), **kw)
-        self.dones = th.zeros((capacity,), **kw)
-        self.pos = 0
-        self.full = False
+    def rows(arr: np.ndarray) -> np.ndarray:
+        return arr[idx].reshape(n, *arr.shape[2:])
 
-    def size(self) -> int:
-        """:return: The number of transitions in the pool"""
-        return self.capacity if self.full else self.pos
-
-    def _order(self) -> th.Tensor:
-        """Indices of the stored rows, oldest first."""
-        n = self.size()
-        start = self.pos if self.full else 0
-        return (th.arange(n, device=self.device) + start) % max(self.capacity, 1)
-
-    def rows(self, idx: th.Tensor | None = None) -> dict[str, Obs]:
-        """
-        :param idx: Row indices (default: every stored row, oldest first)
-        :return: ``observations``, ``actions``, ``next_observations``, ``rewards`` ``[N]``,
-            ``dones`` ``[N]`` and ``timeouts`` ``[N]`` (all zero) of those rows
-        """
-        idx = self._order() if idx is None else idx
-        out: dict[str, Obs] = {
-            "observations": _take(self.observations, idx),
-            "actions": self.actions[idx],
-            "next_observations": _take(self.next_observations, idx),
-            "rewards": self.rewards[idx],
-            "dones": self.dones[idx],
-        }
-        out["timeouts"] = th.zeros_like(out["dones"])  # type: ignore[arg-type]
-        return out
-
-    def resize(self, capacity: int) -> None:
-        """
-        Change the capacity, keeping the newest ``min(capacity, size)`` rows.
-
-        :param capacity: New number of transitions held
-        """
-        capacity = int(capacity)
-        if capacity == self.capacity:
-            return
-        kept = self.rows(self._order()[-capacity:] if capacity > 0 else self._order()[:0])
-        self._allocate(capacity)
-        if capacity > 0 and kept["actions"].shape[0] > 0:  # type: ignore[union-attr]
-            self.add(
-                kept["observations"],
-                kept["actions"],  # type: ignore[arg-type]
-                kept["next_observations"],
-                kept["rewards"],  # type: ignore[arg-type]
-                kept["dones"],  # type: ignore[arg-type]
-            )
-
-    def clear(self) -> None:
-        """Drop every row (the capacity is kept)."""
-        self.pos = 0
-        self.full = False
-
-    def to(self, device: th.device | str) -> ModelPool:
-        """Move the stored tensors to ``device`` (in place); returns ``self``."""
-        self.device = th.device(device)
-        self.observations = _obs_map(lambda t: t.to(self.device), self.observations)
-        self.next_observations = _obs_map(lambda t: t.to(self.device), self.next_observations)
-        for name in ("actions", "rewards", "dones"):
-            setattr(self, name, getattr(self, name).to(self.device))
-        return self
-
-    # --- writing ---------------------------------------------------------------------------
-    def _check_obs(self, name: str, obs: Obs, n: int) -> None:
-        want = self.obs_shape
-        if isinstance(want, dict):
-            if not isinstance(obs, dict) or set(obs) != set(want):
-                raise ValueError(f"{name} must be a dict with keys {sorted(want)}.")
-            shapes = {k: (tuple(obs[k].shape), (n, *want[k])) for k in want}
-        else:
-            if not isinstance(obs, th.Tensor):
-                raise ValueError(f"{name} must be a tensor [N, *{want}].")
-            shapes = {name: (tuple(obs.shape), (n, *want))}
-        for key, (got, expected) in shapes.items():
-            if got != expected:
-                raise ValueError(
-                    f"{name}[{key!r}] must have shape {list(expected)}, got {list(got)}."
-                )
-
-    def add(
-        self,
-        obs: Obs,
-        action: th.Tensor,
-        next_obs: Obs,
-        reward: th.Tensor,
-        done: th.Tensor,
-    ) -> int:
-        """
-        Write a batch of model transitions as (at most two) slices of the ring.
-
-        Rows holding a NaN or inf anywhere are not stored.
-
-        :param obs: Observations ``[N, *obs_shape]`` (a dict of them for ``Dict`` spaces)
-        :param action: Actions in the buffer's [-1, 1] scale ``[N, action_dim]``
-        :param next_obs: Model next observations, as ``obs``
-        :param reward: Model rewards ``[N]``
-        :param done: Terminations ``[N]`` (bool or float); timeouts are always 0
-        :return: How many rows were cut for non-finite values
-        """
-        n = int(action.shape[0])
-        if n == 0:
-            return 0
-        self._check_obs("obs", obs, n)
-        self._check_obs("next_obs", next_obs, n)
-        if action.shape != (n, self.action_dim):
-            raise ValueError(
-                f"action must have shape [{n}, {self.action_dim}], got {list(action.shape)}."
-            )
-        reward, done = reward.reshape(-1), done.reshape(-1)
-        if reward.shape[0] != n or done.shape[0] != n:
-            raise ValueError("reward and done must have one entry per row of action.")
-        finite = th.isfinite(action).all(-1) & th.isfinite(reward)
-        for part in (obs, next_obs):
-            for t in part.values() if isinstance(part, dict) else (part,):
-                if t.is_floating_point():
-                    finite &= (
-                        th.isfinite(t.reshape(n, -1)).all(-1).to(finite.device) if n else finite
-                    )
-        cut = int(n - finite.sum())
-        if cut:
-            keep = finite.nonzero().reshape(-1)
-            obs, next_obs = _take(obs, keep), _take(next_obs, keep)
-            action, reward, done = action[keep], reward[keep], done[keep]
-            n -= cut
-        cap = self.capacity
-        if n == 0 or cap == 0:
-            return cut
-        start = max(0, n - cap)  # only the newest rows fit
-        n -= start
-        first = min(n, cap - self.pos)
-
-        def write(target: th.Tensor, rows: th.Tensor) -> None:
-            rows = (
-                rows[start:]
-                .to(device=self.device, dtype=target.dtype)
-                .reshape(n, *target.shape[1:])
-            )
-            target[self.pos : self.pos + first] = rows[:first]
-            if first < n:  # wrap around the ring
-                target[: n - first] = rows[first:]
-
-        _obs_map(write, self.observations, obs)
-        _obs_map(write, self.next_observations, next_obs)
-        write(self.actions, action)
-        write(self.rewards, reward)
-        write(self.dones, done)
-        if self.pos + n >= cap:
-            self.full = True
-        self.pos = (self.pos + n) % cap
-        return cut
-
-    # --- persistence -----------------------------------------------------------------------
-    def state_dict(self) -> dict[str, Any]:
-        """:return: The stored rows (oldest first, on CPU) and the capacity: tensors and ints"""
-        rows = self.rows()
-        state: dict[str, Any] = {"capacity": self.capacity, "action_dim": self.action_dim}
-        for name, value in rows.items():
-            if name == "timeouts":
-                continue
-            if isinstance(value, dict):
-                state[name] = {k: v.cpu() for k, v in value.items()}
-            else:
-                state[name] = value.cpu()
-        return state
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Replace the pool by ``state`` (from :meth:`state_dict`)."""
-        if int(state["action_dim"]) != self.action_dim:
-            raise ValueError(
-                f"the saved pool has action_dim={state['action_dim']}, this one {self.action_dim}."
-            )
-        self._allocate(int(state["capacity"]))
-        self.add(
-            state["observations"],
-            state["actions"],
-            state["next_observations"],
-            state["rewards"],
-            state["dones"],
-        )
-
-    def ring_state(self) -> dict[str, Any]:
-        """The pool exactly as stored (ring positions kept, for a resumed run to sample the
-        same rows): ``capacity``, ``pos``, ``full`` and the filled part of each tensor."""
-        n = self.size()
-        state: dict[str, Any] = {"capacity": self.capacity, "pos": self.pos, "full": self.full}
-        for name in ("observations", "next_observations", "actions", "rewards", "dones"):
-            state[name] = _obs_map(lambda t: t[:n].cpu().clone(), getattr(self, name))
-        return state
-
-    def load_ring_state(self, state: dict[str, Any]) -> None:
-        """Restore :meth:`ring_state`'s output."""
-        self._allocate(int(state["capacity"]))
-        n = int(state["capacity"]) if state["full"] else int(state["pos"])
-        for name in ("observations", "next_observations", "actions", "rewards", "dones"):
-
-            def put(target: th.Tensor, saved: th.Tensor) -> None:
-                target[:n] = saved.to(device=target.device, dtype=target.dtype)
-
-            _obs_map(put, getattr(self, name), state[name])
-        self.pos, self.full = int(state["pos"]), bool(state["full"])
-
-    def save(self, path: str | os.PathLike[str]) -> None:
-        """Write the pool to ``path`` atomically (tensors only; loads with ``weights_only``)."""
-        save_checkpoint(self.state_dict(), path, kind=_POOL_KIND)
-
-    def load(self, path: str | os.PathLike[str]) -> None:
-        """Read a pool written by :meth:`save`; never unpickles objects."""
-        state = load_checkpoint(path, kind=_POOL_KIND, loader="ModelPool.load")
-        self.load_state_dict(state)
+    obs = obs_map(rows, rb.observations)
+    if rb.optimize_memory_usage:
+        nxt = rb.observations[(idx + 1) % rb.buffer_size].reshape(n, *rb.observations.shape[2:])
+    else:
+        nxt = obs_map(rows, rb.next_observations)
+    act = rows(rb.actions).reshape(n, -1)
+    rew = rows(rb.rewards).reshape(-1)
+    timeouts = rows(rb.timeouts) if getattr(rb, "handle_timeout_termination", False) else 0.0
+    done = (rows(rb.dones) * (1 - timeouts)).reshape(-1)
+    return obs, act, nxt, rew, done
 
 
 class MixedReplayBuffer:
@@ -344,9 +112,7 @@ class MixedReplayBuffer:
 
     def num_real_samples(self, batch_size: int) -> int:
         """:return: How many rows of a ``batch_size`` batch :meth:`sample` takes from real data"""
-        if self.pool.size() == 0:
-            return batch_size
-        return round(self.real_ratio * batch_size)
+        return real_batch_size(batch_size, self.real_ratio, self.pool.size())
 
     def sample(
         self, batch_size: int, env: VecNormalize | None = None
@@ -372,7 +138,7 @@ class MixedReplayBuffer:
             obs, nxt = self._normalize(obs, env), self._normalize(nxt, env)
             rew = th.as_tensor(self.real._normalize_reward(rew.cpu().numpy(), env))
         dev = self.real.device
-        obs, nxt = (_obs_map(lambda t: t.to(dev), o) for o in (obs, nxt))
+        obs, nxt = (obs_map(lambda t: t.to(dev), o) for o in (obs, nxt))
         act, rew = rows["actions"].to(dev), rew.to(dev, th.float32).reshape(-1, 1)  # type: ignore[union-attr]
         done = rows["dones"].to(dev).reshape(-1, 1)  # type: ignore[union-attr]
         cls = DictReplayBufferSamples if isinstance(obs, dict) else ReplayBufferSamples
@@ -386,18 +152,18 @@ class MixedReplayBuffer:
         if real.discounts is not None:
             discounts = cat(real.discounts, th.full_like(rew, self.gamma))
         return cls(
-            _obs_map(cat, real.observations, obs),  # type: ignore[arg-type]
+            obs_map(cat, real.observations, obs),  # type: ignore[arg-type]
             cat(real.actions, act),
-            _obs_map(cat, real.next_observations, nxt),  # type: ignore[arg-type]
+            obs_map(cat, real.next_observations, nxt),  # type: ignore[arg-type]
             cat(real.dones, done),
             cat(real.rewards, rew),
             discounts,
         )
 
     def _normalize(self, obs: Obs, env: VecNormalize) -> Obs:
-        as_np = _obs_map(lambda t: t.cpu().numpy(), obs)
+        as_np = obs_map(lambda t: t.cpu().numpy(), obs)
         normed = self.real._normalize_obs(as_np, env)  # type: ignore[arg-type]
-        return _obs_map(lambda a: th.as_tensor(a, dtype=th.float32), normed)
+        return obs_map(lambda a: th.as_tensor(a, dtype=th.float32), normed)
 
     def save_model_pool(self, path: str | os.PathLike[str]) -> None:
         """Write the model pool to ``path`` (see :meth:`ModelPool.save`; never a pickle)."""

@@ -15,7 +15,7 @@ import torch as th
 from stable_baselines3 import SAC
 from torch import nn
 
-from sb3_mbrl.mbpo import _ObsLayout
+from sb3_mbrl.mbpo.obs_layout import ObsLayout
 
 if TYPE_CHECKING:
     from stable_baselines3.common.vec_env import VecNormalize
@@ -85,7 +85,7 @@ class SACStateValue(nn.Module):
                 "num_action_samples >= 1."
             )
         space = agent.observation_space
-        self._layout = _ObsLayout(space)  # refuses images / discrete entries with SB3's message
+        self._layout = ObsLayout(space)  # refuses images / discrete entries with SB3's message
         if self._layout.is_dict and any(
             k not in self._layout.vector_keys for k in self._layout.carried_keys
         ):

@@ -152,10 +152,10 @@ class TestDecisionLens:
         assert (rb.dones[: rb.pos] * (1 - rb.timeouts[: rb.pos])).sum() > 0  # terminations
         for steps in (60, 120):
             lens = balance.lens_metrics(2 * steps, max_starts=10**6)
-            expected = _expected_realised(balance, steps, balance.lens_horizon)
+            expected = _expected_realised(balance, steps, balance.config.lens_horizon)
             assert lens["decision/realised_return"] == pytest.approx(expected, rel=1e-6)
             # reward 1 per step: the branches' predicted return is a step count in [1, h]
-            assert 1.0 <= lens["decision/predicted_return"] <= balance.lens_horizon + 0.5
+            assert 1.0 <= lens["decision/predicted_return"] <= balance.config.lens_horizon + 0.5
 
     def test_trajectory_pieces_respect_episode_boundaries(self, balance: MBPO) -> None:
         (obs, _, nxt, _, terminated), segments = balance._fresh_segments(120)

@@ -184,7 +184,8 @@ class TestBranches:
         assert model._model_pool_capacity(3, num_real=2) == 2 * 40 * 3
 
     def test_disagreement_extension_off_by_default_and_cuts_branches(self) -> None:
-        assert MBPO("MlpPolicy", "Pendulum-v1", **tiny()).rollout_disagreement_threshold is None
+        default = MBPO("MlpPolicy", "Pendulum-v1", **tiny())
+        assert default.config.rollout_disagreement_threshold is None
         model = MBPO("MlpPolicy", "Pendulum-v1", **tiny(rollout_disagreement_threshold=0.0))
         model.learn(150)
         # disagreement is positive everywhere, so a zero threshold stores nothing

@@ -298,7 +298,7 @@ class TestCLIRunDirectory:
         summary = json.loads((out / "summary.json").read_text())
         assert summary["env_steps"] == 200
         loaded = MBPO.load(out / "agent.zip")
-        assert loaded.num_timesteps == 200 and loaded.on_nonfinite == "drop"
+        assert loaded.num_timesteps == 200 and loaded.config.on_nonfinite == "drop"
         assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
 
     def test_budget_shorter_than_one_epoch_is_refused_before_the_run(

@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from sb3_mbrl import MBPO, MBPOConfig
-from sb3_mbrl.mbpo import _STREAMS, _stream_seeds, cli_main
+from sb3_mbrl.mbpo import STREAMS, cli_main, stream_seeds
 
 # A small Pendulum run (episodes of 200 steps, epochs of 100): the epoch-end checkpoints at
 # 100 and 300 fall mid-episode, those at 200 and 400 on an episode end.
@@ -110,8 +110,10 @@ class TestConfig:
         # InvertedPendulum-v5's preset (paper config): Python and the CLI read it alike
         agent = MBPO("MlpPolicy", "InvertedPendulum-v5")
         assert agent.config == MBPOConfig.preset("InvertedPendulum-v5")
-        assert (agent.gradient_steps, agent.epoch_length, agent.target_entropy) == (10, 250, -0.05)
-        assert agent.rollout_schedule == (0, 1, 1, 1) and not agent.small_data_scaling
+        assert agent.config.epoch_length == 250
+        assert (agent.gradient_steps, agent.target_entropy) == (10, -0.05)
+        assert agent.config.rollout_schedule == (1,) and agent.rollout_length == 1
+        assert not agent.config.small_data_scaling
         assert agent.dynamics_model.ensemble.num_members == 7
         run = tmp_path / "ip"
         assert cli_main(["--env", "InvertedPendulum-v5", "--steps", "0", "--out", str(run)]) == 0
@@ -125,7 +127,7 @@ class TestConfig:
         assert (agent.gradient_steps, agent.batch_size, agent.buffer_size) == (
             cfg.sac.gradient_steps, cfg.sac.batch_size, cfg.sac.buffer_size,
         )
-        assert agent.rollout_schedule == cfg.rollout_schedule == (20, 150, 1, 15)
+        assert agent.config.rollout_schedule == cfg.rollout_schedule == (20, 150, 1, 15)
 
     def test_unknown_override_names_the_closest_option(self) -> None:
         with pytest.raises(TypeError, match="did you mean 'rollout_batch_size'"):
@@ -145,8 +147,8 @@ class TestConfig:
             MBPO("MlpPolicy", "FetchReach-v4")
 
     def test_streams_are_independent_and_seeded(self) -> None:
-        seeds = _stream_seeds(0)
-        assert list(seeds) == list(_STREAMS) and len(set(seeds.values())) == len(_STREAMS)
+        seeds = stream_seeds(0)
+        assert list(seeds) == list(STREAMS) and len(set(seeds.values())) == len(STREAMS)
         agent = MBPO("MlpPolicy", "Pendulum-v1", seed=0, **SMALL)
         assert agent.dynamics_model.seed == seeds["dynamics"]
         fresh = torch.Generator().manual_seed(seeds["rollout"])
@@ -181,10 +183,11 @@ def test_sb3_mbrl_imports_only_the_ground_floor() -> None:
         "torchrl_mbrl.models.config", "torchrl_mbrl.models.dynamics",
         "torchrl_mbrl.models.termination", "torchrl_mbrl.envs.tasks",
         "torchrl_mbrl.envs.wrappers", "torchrl_mbrl.diagnostics.lenses",
+        "torchrl_mbrl.data.pool", "torchrl_mbrl.models.branches",
     }  # fmt: skip
     root = Path(__file__).resolve().parents[1] / "sb3_mbrl"
     found = set()
-    for path in root.glob("*.py"):
+    for path in root.rglob("*.py"):
         tree = ast.parse(path.read_text())
         # an import inside a function runs only when it is called (e.g. SACStateValue's
         # tensordict module): only module-level imports load with `import sb3_mbrl`

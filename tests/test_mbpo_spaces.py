@@ -178,7 +178,7 @@ class TestComposedBuffer:
                 replay_buffer_kwargs={"real_ratio": 0.2},
                 **tiny(),
             )
-        assert type(model.replay_buffer) is ReplayBuffer and model.real_ratio == 0.2
+        assert type(model.replay_buffer) is ReplayBuffer and model.config.real_ratio == 0.2
 
     def test_non_finite_branch_rows_are_cut_and_logged(self) -> None:
         class NaNModel(DynamicsModel):

@@ -8,7 +8,7 @@ import numbers
 import os
 import time
 from collections.abc import Callable
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar
 
 import numpy as np
 import torch as th
@@ -38,10 +38,7 @@ __all__ = ["MBPO"]
 
 _LOG = logging.getLogger("sb3_mbrl.mbpo")
 
-SelfMBPO = TypeVar("SelfMBPO", bound="MBPO")
-
 TerminationFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
-Obs = th.Tensor | dict[str, th.Tensor]
 
 
 class MBPO(

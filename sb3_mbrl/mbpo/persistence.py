@@ -532,7 +532,7 @@ class PersistenceMixin:
         made_env_id = None
         if isinstance(env, str):
             made_env_id = env
-            policy = (saved.get("_config_dict") or {}).get("policy", "MlpPolicy")
+            policy = (saved.get(CONFIG_KEY) or {}).get("policy", "MlpPolicy")
             env = make_env_for(env, policy)
         model = super().load(
             path,

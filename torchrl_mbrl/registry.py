@@ -135,8 +135,7 @@ class Algorithm:
         if overrides:
             config = agent.config.replace(**overrides)
             if config != agent.config:
-                # MBPO's config lives in its ``_config_dict`` (``config`` rebuilds from it)
-                agent._config_dict = config.to_dict()
+                agent.config = config
         return agent
 
     def learn(self, agent: Agent, n: int) -> Agent:

@@ -40,6 +40,7 @@ __all__ = [
     "claim_run_dir",
     "holds_run",
     "next_free_run_dir",
+    "release",
     "release_with",
 ]
 
@@ -196,15 +197,31 @@ def claim_run_dir(
     return claim
 
 
-def _drop(key: Path) -> None:
+def _drop(key: Path) -> bool:
+    """One user of the claim on ``key`` is done; ``True`` when that released the lock."""
     with _CLAIMS_LOCK:
         claim = _CLAIMS.get(key)
         if claim is None:
-            return
+            return False
         claim.users -= 1
-        if claim.users <= 0:
-            del _CLAIMS[key]
-            claim.lock.release(force=True)
+        if claim.users > 0:
+            return False
+        del _CLAIMS[key]
+        claim.lock.release(force=True)
+        return True
+
+
+def release(claim: _Claim, *, remove_dir: bool = False) -> None:
+    """Give up one use of ``claim`` now (a writer that failed before it wrote anything).
+
+    With ``remove_dir``, a directory left holding nothing but the guard's own files is removed
+    once the lock is released: a run refused at construction leaves no directory behind.
+    """
+    path = claim.path
+    if _drop(path.resolve()) and remove_dir:
+        leftovers = {p.name for p in path.iterdir()} if path.is_dir() else set()
+        if leftovers <= {LOCK_FILE, WRITER_FILE}:
+            shutil.rmtree(path)
 
 
 def release_with(owner: Any, claim: _Claim) -> None:

@@ -23,6 +23,7 @@ from torchrl_mbrl.runs.guard import (
     RunDirectoryLockedError,
     claim_run_dir,
     next_free_run_dir,
+    release,
     release_with,
 )
 
@@ -426,11 +427,16 @@ def train_cli(
             print(f"run directory: {out}")
         # refuse (or clear, with --overwrite) before anything is built; the agent then writes
         # under this process's claim
+        created = not out.exists()
         try:
             claim = claim_run_dir(out, overwrite=args.overwrite)
         except (RunDirectoryExistsError, RunDirectoryLockedError) as err:
             p.exit(2, f"{prog}: error: {err}\n")
-        agent = require_agent(build(args, config, out), "build")
+        try:
+            agent = require_agent(build(args, config, out), "build")
+        except BaseException:  # refused at construction: a directory made for it goes again
+            release(claim, remove_dir=created)
+            raise
         release_with(agent, claim)
         total = getattr(config, budget_field)
     left = int(total) - int(agent.budget_done)

@@ -1,5 +1,7 @@
 """The three lenses of one planned PETS episode: the ``fidelity/*``, ``uncertainty/*`` and
-``decision/*`` keys of its row (scored by :mod:`torchrl_mbrl.diagnostics.lenses`).
+``decision/*`` keys of its row, built by the one lens orchestration
+(:func:`torchrl_mbrl.diagnostics.lenses.lens_row`) from the probes of
+:mod:`torchrl_mbrl.diagnostics.probes`.
 
 Everything here draws from the lenses' own generator, never from the run's streams, so a run
 is the same with or without its lenses.
@@ -7,22 +9,16 @@ is the same with or without its lenses.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import torch
 
-from torchrl_mbrl.diagnostics.lenses import (
-    decision_metrics,
-    model_lens_metrics,
-    off_support_fraction,
-    open_loop_metrics,
-    spread_score,
-)
+from torchrl_mbrl.diagnostics.lenses import DecisionEvidence, lens_row
+from torchrl_mbrl.diagnostics.probes import fresh_prediction, model_spread, open_loop_metrics
 from torchrl_mbrl.models import DynamicsModel
 from torchrl_mbrl.planners import PETSPlanner, PlanEvaluation
 
-__all__ = ["episode_lenses", "epistemic_spread", "evaluate_plans", "planned_inputs"]
+__all__ = ["episode_lenses", "evaluate_plans", "planned_inputs"]
 
 
 def planned_inputs(evaluation: PlanEvaluation) -> tuple[torch.Tensor, torch.Tensor]:
@@ -33,29 +29,6 @@ def planned_inputs(evaluation: PlanEvaluation) -> tuple[torch.Tensor, torch.Tens
     actions = evaluation.actions[:, None, 1:].expand(b, p, h1, -1)  # [B, P, H-1, a]
     live = ~evaluation.done[:, :, :-1]  # alive at t = 1 .. H-1
     return states[live].cpu(), actions[live].cpu()
-
-
-@torch.no_grad()
-def epistemic_spread(model: DynamicsModel, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-    """`[N]` the model's epistemic spread (standardised,
-    :func:`~torchrl_mbrl.diagnostics.lenses.spread_score`) at ``obs`` `[N, o]`, ``act`` `[N, a]`
-    on the CPU; ``inf`` where a state or the prediction is not finite (a diverged imagined
-    state is off the support by any measure).
-
-    Note:
-        :func:`~torchrl_mbrl.diagnostics.lenses.model_spread` computes the same score for
-        finite rows, but its prediction raises on a non-finite moment, which a diverged
-        imagined state can give: this one scores those rows ``inf`` instead.
-    """
-    spread = torch.full((obs.shape[0],), math.inf)
-    finite = torch.isfinite(obs).all(-1) & torch.isfinite(act).all(-1)
-    if bool(finite.any()):
-        dev = model.input_mean.device
-        pred = model.predict(obs[finite].to(dev, torch.float32), act[finite].to(dev, torch.float32),
-                             allow_nonfinite=True)
-        s = spread_score(pred.epistemic_var, model.target_std[..., : model.obs_dim]).cpu()
-        spread[finite] = torch.where(torch.isfinite(s), s, math.inf)
-    return spread
 
 
 @torch.no_grad()
@@ -83,14 +56,16 @@ def episode_lenses(
 ) -> dict[str, float]:
     """The lens keys of the planned episode that just ended, before any refit.
 
-    - fidelity/uncertainty: :func:`~torchrl_mbrl.diagnostics.lenses.model_lens_metrics` of the
-      current model on the transitions stored since its last fit (the fresh data);
+    - fidelity/uncertainty: the current model's
+      :func:`~torchrl_mbrl.diagnostics.probes.fresh_prediction` of the transitions stored
+      since its last fit (the fresh data);
     - open-loop RMSE along the episode's executed trajectory under its actions (when its
       stored transitions are contiguous, i.e. none was dropped);
     - decision: the predicted first-step rewards summed over the episode vs its return,
       and the share of the chosen plans' imagined states (with the plans' actions there)
-      whose epistemic spread exceeds the 95th percentile of the spread on the model's
-      training rows;
+      whose epistemic spread (:func:`~torchrl_mbrl.diagnostics.probes.model_spread`,
+      ``inf`` where a state or its prediction is not finite) exceeds the 95th percentile of
+      the spread on the model's training rows;
     - not a lens key: ``plan_return_predicted`` / ``plan_return_realised`` /
       ``plan_return_gap``, the chosen plans' whole-horizon predicted return vs the real
       return of the ``H`` steps that followed, averaged over the steps with ``H`` steps
@@ -113,20 +88,24 @@ def episode_lenses(
     """
     obs, act, nxt = data
     n_fit = num_fitted
-    out = model_lens_metrics(model, obs[n_fit:], act[n_fit:], nxt[n_fit:])
+    fresh = fresh_prediction(model, obs[n_fit:], act[n_fit:], nxt[n_fit:])
+    open_loop = None
     ep_obs, ep_act, ep_nxt = obs[episode_start:], act[episode_start:], nxt[episode_start:]
     if ep_obs.shape[0] > 0 and torch.equal(ep_obs[1:], ep_nxt[:-1]):
         trajectory = torch.cat([ep_obs, ep_nxt[-1:]])
-        out.update(open_loop_metrics(model, trajectory, ep_act, generator=generator))
-    off_support = math.nan
+        open_loop = open_loop_metrics(model, trajectory, ep_act, generator=generator)
+    query = reference = torch.zeros(0)  # no plans or no fit rows: off-support is nan
     planned = [planned_inputs(e) for e in evaluated]
     if planned and n_fit > 0:
-        query = epistemic_spread(model, torch.cat([o for o, _ in planned]),
-                                 torch.cat([a for _, a in planned]))
-        reference = epistemic_spread(model, obs[:n_fit], act[:n_fit])
-        off_support = off_support_fraction(query, reference[torch.isfinite(reference)])
+        # a diverged imagined state is off the support by any measure: spread inf
+        query = model_spread(model, torch.cat([o for o, _ in planned]),
+                             torch.cat([a for _, a in planned]), nonfinite="inf")
+        reference = model_spread(model, obs[:n_fit], act[:n_fit], nonfinite="inf")
+        reference = reference[torch.isfinite(reference)]
     predicted = sum(float(e.first_reward.sum()) for e in evaluated)
-    out.update(decision_metrics(predicted, float(sum(rewards)), off_support=off_support))
+    decision = DecisionEvidence(predicted, float(sum(rewards)), query_spread=query,
+                                reference_spread=reference)
+    out = lens_row(fresh, open_loop=open_loop, decision=decision)
     h = planning_horizon
     windows = len(rewards) - h + 1
     if evaluated and windows > 0:

@@ -21,6 +21,7 @@ import torch
 from torchrl_mbrl._common.config import spawn_seeds
 from torchrl_mbrl.pilco import PILCO, GPDynamics, LinearController, RBFController, get_setup
 from torchrl_mbrl.pilco.trainer import SEED_STREAMS, PILCOConfig, cli_main
+from torchrl_mbrl.runs.guard import holds_run
 
 # Tiny budgets: these tests check plumbing, not learning.
 TINY = {"num_basis": 5, "opt_iters": 2, "progress": False, "gp_kwargs": {"fit_iters": 10}}
@@ -171,11 +172,12 @@ class TestPILCOConfig:
         assert PILCO("Pendulum-v1", seed=0, num_basis=7).config == PILCOConfig.preset(
             "Pendulum-v1").replace(num_basis=7)
         out = tmp_path / "cli"
-        # trials 0 is refused after the config is resolved, before anything runs
+        # trials 0 is refused after the config is resolved, before anything runs: the
+        # run-directory guard has claimed (created) --out by then, but no run is in it
         with pytest.raises(SystemExit):
             cli_main(["--env", "Pendulum-v1", "--trials", "0", "--threads", "0", "--out",
                       str(out)])
-        assert not out.exists()
+        assert not holds_run(out)
 
     def test_history_keys_and_deprecated_rows_alias(self) -> None:
         agent = PILCO("Pendulum-v1", seed=2, **TINY)

@@ -100,6 +100,58 @@ class TestRefusal:
         assert holds_run(tmp_path / "a_1") and not holds_run(tmp_path / "a_2")
 
 
+# the same tiny PETS in Python keywords, and a PILCO run of a second
+PETS_TINY = dict(num_members=2, num_elites=2, hidden_sizes=(8,), planning_horizon=3,
+                 optim_steps=1, num_candidates=8, top_k=2, num_particles=2, max_episode_steps=10,
+                 max_epochs=2, progress=False, lenses=False)
+PILCO_TINY = dict(num_basis=3, opt_iters=1, horizon=5, gp_kwargs={"fit_iters": 5}, progress=False)
+
+
+class TestPythonOverwrite:
+    """``overwrite=True`` of the Python constructors (and ``from_config``) replaces a run; without
+    it, a directory holding a run is refused untouched."""
+
+    def test_pets_overwrite_replaces_a_run(self, tmp_path):
+        from torchrl_mbrl.pets import PETS
+
+        run = tmp_path / "run"
+        PETS("Pendulum-v1", seed=0, out_dir=run, **PETS_TINY).learn(1)
+        (run / "sb3").mkdir()  # a derived folder of the old run goes too
+        before = _snapshot(run)
+        with pytest.raises(RunDirectoryExistsError, match="overwrite=True"):
+            PETS("Pendulum-v1", seed=1, out_dir=run, **PETS_TINY)
+        assert _snapshot(run) == before, "a refused run changed the directory"
+        agent = PETS("Pendulum-v1", seed=1, out_dir=run, overwrite=True, **PETS_TINY)
+        for old in ("agent.pt", "summary.json", "sb3"):
+            assert not (run / old).exists(), f"overwrite kept the old run's {old}"
+        assert json.loads((run / "progress.json").read_text()) == []  # the new run's, empty
+        agent.learn(1)
+        assert json.loads((run / "summary.json").read_text())["seed"] == 1
+        assert len(json.loads((run / "progress.json").read_text())) == 2  # its own rows only
+        assert PETS.load(run).seed == 1
+
+    def test_pilco_refuses_and_overwrites_the_same_way(self, tmp_path):
+        from torchrl_mbrl.pilco import PILCO, PILCOConfig
+
+        run = tmp_path / "run"
+        PILCO("Pendulum-v1", seed=0, out_dir=run, **PILCO_TINY).learn(0)
+        before = _snapshot(run)
+        with pytest.raises(RunDirectoryExistsError, match="overwrite=True"):
+            PILCO("Pendulum-v1", seed=1, out_dir=run, **PILCO_TINY)
+        config = PILCOConfig.for_env("Pendulum-v1").replace(**PILCO_TINY)
+        with pytest.raises(RunDirectoryExistsError, match="overwrite=True"):
+            PILCO.from_config("Pendulum-v1", config, seed=1, out_dir=run)
+        assert _snapshot(run) == before, "a refused run changed the directory"
+        agent = PILCO.from_config("Pendulum-v1", config, seed=1, out_dir=run, overwrite=True)
+        for old in ("agent.pt", "summary.json"):
+            assert not (run / old).exists(), f"overwrite kept the old run's {old}"
+        assert json.loads((run / "progress.json").read_text()) == []  # the new run's, empty
+        agent.learn(0)
+        assert json.loads((run / "summary.json").read_text())["seed"] == 1
+        assert [r["trial"] for r in json.loads((run / "progress.json").read_text())] == [0]
+        assert PILCO.load(run).seed == 1
+
+
 class TestOneWriter:
     def test_a_second_process_fails_at_once_naming_the_holder(self, tmp_path):
         run = tmp_path / "run"

@@ -108,8 +108,8 @@ class Algorithm:
         if self.sb3:
             agent = cls(config.policy, env_id, config=config, seed=seed,  # type: ignore[attr-defined]
                         device=device, out_dir=out_dir)
-        else:
-            agent = cls(env_id, config, seed=seed, device=device, out_dir=out_dir)
+        else:  # the agent's one constructor from a config (Agent.from_config)
+            agent = cls.from_config(env_id, config, seed=seed, device=device, out_dir=out_dir)
         return require_agent(agent, f"{self.module}.{self.agent}")
 
     def resume(

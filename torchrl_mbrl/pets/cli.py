@@ -33,7 +33,8 @@ def cli_main(argv: Sequence[str] | None = None) -> int:
     """
 
     def build(args: Any, config: PETSConfig, out: Path) -> PETS:
-        return PETS(args.env, config, seed=args.seed, device=args.device or "cpu", out_dir=out)
+        return PETS.from_config(args.env, config, seed=args.seed, device=args.device or "cpu",
+                                out_dir=out)
 
     def resume(args: Any, run_dir: Path) -> PETS:
         given = {k: getattr(args, k) for k in ("episodes", "progress")

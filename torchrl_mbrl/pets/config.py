@@ -7,12 +7,14 @@ import dataclasses
 from typing import Any, ClassVar, Literal
 
 from torchrl_mbrl._common.config import Config, option
+from torchrl_mbrl.envs.cartpole_swingup import DEFAULT_ENV
 from torchrl_mbrl.models.config import EnsembleConfig
 from torchrl_mbrl.planners import PlannerConfig
 
 __all__ = ["DEFAULT_ENV", "SEED_STREAMS", "PETSConfig", "ValueConfig"]
 
-DEFAULT_ENV = "mbrl/CartPoleSwingUp-v0"
+# DEFAULT_ENV (``mbrl train pets``'s env without ``--env``) is the swing-up's
+# torchrl_mbrl.envs.cartpole_swingup.DEFAULT_ENV, re-exported here
 
 #: The random streams of a run, each seeded from ``spawn_seeds(seed, SEED_STREAMS)`` (new
 #: streams are appended, so the others keep their seeds). ``"lenses"`` is the lens

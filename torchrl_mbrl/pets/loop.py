@@ -140,6 +140,8 @@ class PETS(PETSCheckpoint):
             ``progress.csv``/``.json``, ``learning_curve.png``, ``summary.json`` and the
             checkpoint ``agent.pt``, written atomically after every ``checkpoint_every``
             episodes (random ones included). Its writability is checked before every episode.
+            A directory that already holds a run is refused (resume it with :meth:`load`)
+            unless ``overwrite``.
         task (Task, optional): the reward/termination; default ``get_task(env_id)``.
         value_function (callable or TensorDictModule, optional): **an extension**: a given
             (not learned) terminal value ``[*, o] -> [*]`` for the planner, added as
@@ -148,6 +150,9 @@ class PETS(PETSCheckpoint):
             agent's ``gamma``); it is not saved with the agent (pass it again to ``load``).
             For a value learned while PETS collects, set ``terminal_value="sac"`` or ``"td"``
             instead (:mod:`torchrl_mbrl.pets.terminal_value`).
+        overwrite (bool): replace the run already in ``out_dir`` (its files are removed);
+            default ``False``: such a directory is refused with
+            :class:`~torchrl_mbrl.runs.guard.RunDirectoryExistsError`.
         **overrides: flat :class:`PETSConfig` field names applied over ``config``
             (``top_k=10``, ``num_members=3``, ``episodes=5``, ...); an unknown name raises a
             ``TypeError`` naming the closest option.
@@ -183,6 +188,7 @@ class PETS(PETSCheckpoint):
         out_dir: str | os.PathLike[str] | None = None,
         task: Task | None = None,
         value_function: Callable[[torch.Tensor], torch.Tensor] | TensorDictModuleBase | None = None,
+        overwrite: bool = False,
         **overrides: Any,
     ) -> None:
         if isinstance(config, (int, np.integer)) and not isinstance(config, bool):
@@ -276,7 +282,37 @@ class PETS(PETSCheckpoint):
         self._wall_offset = 0.0  # wall seconds of the run before this process (resume)
         self._wall_start = time.perf_counter()
         self.last_fit: dict[str, Any] = {}
-        self._open_run_dir(out_dir, cfg.to_dict(), title=f"PETS on {self.env_id}")
+        self.open_run_dir(out_dir, overwrite=overwrite)
+
+    @classmethod
+    def from_config(
+        cls,
+        env: str | gym.Env | EnvBase,
+        config: PETSConfig,
+        *,
+        seed: int | None = None,
+        device: torch.device | str = "cpu",
+        out_dir: str | os.PathLike[str] | None = None,
+        overwrite: bool = False,
+    ) -> PETS:
+        """A fresh agent on ``env`` with exactly ``config``: the one way the CLI, the registry
+        and the sweep build PETS (:meth:`torchrl_mbrl.runs.agent.Agent.from_config`).
+
+        Args:
+            env (str or gymnasium.Env or torchrl EnvBase): as for :class:`PETS`.
+            config (PETSConfig): the run's settings, used as they are.
+
+        Keyword Args:
+            seed, device, out_dir, overwrite: as for :class:`PETS`.
+
+        Examples:
+            >>> cfg = PETSConfig.for_env("Pendulum-v1").replace(episodes=0, progress=False)
+            >>> PETS.from_config("Pendulum-v1", cfg, seed=0).config == cfg
+            True
+        """
+        if not isinstance(config, PETSConfig):
+            raise TypeError(f"config must be a PETSConfig, got {type(config).__name__}.")
+        return cls(env, config, seed=seed, device=device, out_dir=out_dir, overwrite=overwrite)
 
     def _value_dynamics(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """The learned value's model branches: next observations `[N, o]` of ``obs [N, o]``

@@ -1,5 +1,6 @@
-"""PETS's checkpoint: :meth:`~PETSCheckpoint.save` writes every piece of state a resumed run
-needs to be the same run, :meth:`~PETSCheckpoint.load` rebuilds the agent from it."""
+"""PETS's checkpoint: the state a resumed run needs to be the same run, declared for the one
+persistence path (:class:`~torchrl_mbrl.runs.persistence.CheckpointMixin`), whose
+:meth:`~PETSCheckpoint.save` writes it; :meth:`~PETSCheckpoint.load` rebuilds the agent."""
 
 from __future__ import annotations
 
@@ -7,8 +8,7 @@ import os
 import time
 import warnings
 from collections.abc import Callable, Mapping
-from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -16,13 +16,20 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 
-from torchrl_mbrl._common.serialization import CheckpointError, load_checkpoint, save_checkpoint
+from torchrl_mbrl._common.serialization import CheckpointError
 from torchrl_mbrl.envs import Task
 from torchrl_mbrl.models import DynamicsModel
 from torchrl_mbrl.pets.config import PETSConfig
 from torchrl_mbrl.pets.terminal_value import ValueLearner
 from torchrl_mbrl.planners import PETSPlanner
-from torchrl_mbrl.runs.run_dir import RunDirMixin
+from torchrl_mbrl.runs.persistence import (
+    CheckpointMixin,
+    generator_state,
+    gym_rng_state,
+    module_state,
+    set_generator_state,
+    set_gym_rng_state,
+)
 
 if TYPE_CHECKING:
     from torchrl_mbrl.envs.model_env import ModelEnv
@@ -31,12 +38,17 @@ if TYPE_CHECKING:
 __all__ = ["PETSCheckpoint"]
 
 
-class PETSCheckpoint(RunDirMixin):
+class PETSCheckpoint(CheckpointMixin):
     """Save and load of :class:`~torchrl_mbrl.pets.PETS` (its base class): one file, ``kind``
     ``"pets"``, holding tensors and plain containers only.
 
-    The state it reads and writes is the agent's, declared here; :class:`PETS` builds it.
+    The state it reads and writes is the agent's, declared here (:meth:`checkpoint_state`,
+    :meth:`load_checkpoint_state`); :class:`PETS` builds it.
     """
+
+    checkpoint_required: ClassVar[tuple[str, ...]] = (
+        "config", "env_id", "model", "device_rngs", "planner", "data", "rows", "counters",
+    )
 
     config: PETSConfig
     env: EnvBase
@@ -71,50 +83,39 @@ class PETSCheckpoint(RunDirMixin):
         inner = getattr(self.env, "_env", None)  # torchrl's GymWrapper keeps it here
         return inner if isinstance(inner, gym.Env) else None
 
-    def save(self, path: str | os.PathLike[str]) -> Path:
-        """Save everything a resumed run needs to be the same run: the config, the model
+    def checkpoint_state(self) -> dict[str, Any]:
+        """Everything a resumed run needs to be the same run: the config, the model
         (weights, normalisers, elites, the trainer's Adam state), the learned terminal value's
         networks, optimisers and generator (with ``terminal_value`` on), every random stream (the
         model's, the trainer's, the model env's, the planner's, the random actions' and the
         gym env's ``np_random`` and action-space RNGs), the planner's warm start (so a loaded
         agent plans the same next action), the data, the counters and the rows.
 
-        The file holds only tensors and plain containers, written atomically (a failing write
-        leaves the previous file intact) with
-        :func:`torchrl_mbrl._common.serialization.save_checkpoint`. Torch's
-        global RNG is not saved: nothing in the loop draws from it. A torchrl env that wraps
-        no gymnasium env keeps its own RNG (not saved).
+        Torch's global RNG is not saved: nothing in the loop draws from it. A torchrl env that
+        wraps no gymnasium env keeps its own RNG (not saved).
         """
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         obs, act, next_obs = self.dataset()
         model = self.model
         gym_env = self._gym_env()
-        env_rng = None
-        if gym_env is not None:
-            env_rng = {
-                "np_random": gym_env.unwrapped.np_random.bit_generator.state,
-                "action_space": gym_env.action_space.np_random.bit_generator.state,
-            }
-        state = {
+        return {
             "config": self.config.to_dict(),
             "env_id": self.env_id,
             "seed": self.seed,
             "model": {
-                "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+                "state_dict": module_state(model),
                 "optimizer": model.trainer.optimizer.state_dict(),
-                "trainer_rng": model.trainer.generator.get_state(),
+                "trainer_rng": generator_state(model.trainer.generator),
             },
             "device_rngs": {
                 "device": self.device.type,
-                "model": model.generator.get_state(),
-                "model_env": self.model_env.generator.get_state(),
+                "model": generator_state(model.generator),
+                "model_env": generator_state(self.model_env.generator),
             },
             "planner": self.planner.warm_start_state(),
-            "lenses_rng": self._lens_gen.get_state(),
+            "lenses_rng": generator_state(self._lens_gen),
             "value": None if self.value is None else self.value.checkpoint_state(),
-            "random_actions_rng": self._rng.bit_generator.state,
-            "env_rng": env_rng,
+            "random_actions_rng": generator_state(self._rng),
+            "env_rng": None if gym_env is None else gym_rng_state(gym_env),
             "data": {"obs": obs, "action": act, "next_obs": next_obs},
             "rows": self.history,
             "counters": {
@@ -126,32 +127,32 @@ class PETSCheckpoint(RunDirMixin):
                 "cpu_time_s": self._cpu_offset + time.process_time() - self._cpu_start,
             },
         }
-        return save_checkpoint(state, path, kind="pets")
 
-    def _restore(self, state: Mapping[str, Any]) -> None:
+    def load_checkpoint_state(self, state: Mapping[str, Any]) -> None:
+        """Restore :meth:`checkpoint_state` into a freshly built agent (the model/planner
+        generators only on the device type that saved them)."""
         m = state["model"]
         self.model.load_state_dict(m["state_dict"])
         self.model.trainer.optimizer.load_state_dict(m["optimizer"])
-        self.model.trainer.generator.set_state(m["trainer_rng"])
+        set_generator_state(self.model.trainer.generator, m["trainer_rng"])
         rngs = state["device_rngs"]
         if rngs["device"] == self.device.type:
-            self.model.generator.set_state(rngs["model"])
-            self.model_env.generator.set_state(rngs["model_env"])
+            set_generator_state(self.model.generator, rngs["model"])
+            set_generator_state(self.model_env.generator, rngs["model_env"])
             self.planner.load_warm_start_state(state["planner"])
             if state.get("lenses_rng") is not None:  # absent in checkpoints before the lenses
-                self._lens_gen.set_state(state["lenses_rng"])
+                set_generator_state(self._lens_gen, state["lenses_rng"])
         else:
             self.planner.total_model_rows = int(state["planner"]["total_model_rows"])
             warnings.warn(
                 f"the checkpoint's model/planner generators are {rngs['device']} generators; "
                 f"on {self.device.type} they restart from the seed (the run continues, but "
-                "not as the same random stream).", RuntimeWarning, stacklevel=3,
+                "not as the same random stream).", RuntimeWarning, stacklevel=4,
             )
-        self._rng.bit_generator.state = state["random_actions_rng"]
+        set_generator_state(self._rng, state["random_actions_rng"])
         gym_env = self._gym_env()
         if state.get("env_rng") is not None and gym_env is not None:
-            gym_env.unwrapped.np_random.bit_generator.state = state["env_rng"]["np_random"]
-            gym_env.action_space.np_random.bit_generator.state = state["env_rng"]["action_space"]
+            set_gym_rng_state(gym_env, state["env_rng"])
         data = state["data"]
         self._obs = list(data["obs"])
         self._act = list(data["action"])
@@ -207,22 +208,13 @@ class PETSCheckpoint(RunDirMixin):
                 arbitrary objects, another algorithm's file (the message names its loader),
                 or one that lacks what this version needs (naming the version that saved it).
         """
-        run_dir = Path(path) if Path(path).is_dir() else None
-        state = load_checkpoint(
-            cls.checkpoint_file(path), kind="pets", loader="PETS.load",
-            required=("config", "env_id", "model", "device_rngs", "planner", "data", "rows",
-                      "counters"),
-        )
-        agent = cls(
-            env if env is not None else state["env_id"], PETSConfig.from_dict(state["config"]),
-            seed=state.get("seed"), device=device if device is not None else "cpu", task=task,
-            value_function=value_function, **overrides,
-        )
-        agent._restore(state)
-        target = out_dir if out_dir is not None else run_dir
-        if target is not None:
-            agent._open_run_dir(
-                target, agent.config.to_dict(), title=f"PETS on {agent.env_id}",
-                rows=agent.history,
+
+        def build(state: dict[str, Any]) -> PETS:
+            return cls(
+                env if env is not None else state["env_id"],
+                PETSConfig.from_dict(state["config"]), seed=state.get("seed"),
+                device=device if device is not None else "cpu", task=task,
+                value_function=value_function, **overrides,
             )
-        return agent
+
+        return cls.load_with(path, build, out_dir=out_dir)  # type: ignore[return-value]

@@ -44,8 +44,8 @@ def cli_main(argv: Sequence[str] | None = None) -> int:
     def build(args: argparse.Namespace, config: PILCOConfig, out: Path) -> PILCO:
         if config.trials < 1:
             raise SystemExit("--trials must be >= 1")
-        return PILCO(args.env, config, seed=args.seed, device=args.device or "cpu",
-                     out_dir=out)
+        return PILCO.from_config(args.env, config, seed=args.seed, device=args.device or "cpu",
+                                 out_dir=out)
 
     def resume(args: argparse.Namespace, run_dir: Path) -> PILCO:
         # train_cli allows only the budget and --progress/--no-progress with --resume

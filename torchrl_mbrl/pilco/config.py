@@ -7,11 +7,12 @@ import dataclasses
 from typing import Any, ClassVar, Literal
 
 from torchrl_mbrl._common.config import Config, option
+from torchrl_mbrl.envs.cartpole_swingup import DEFAULT_ENV
 
 __all__ = ["DEFAULT_ENV", "SEED_STREAMS", "PILCOConfig"]
 
-#: the env ``mbrl train pilco`` trains on without ``--env``
-DEFAULT_ENV = "mbrl/CartPoleSwingUp-v0"
+# DEFAULT_ENV (the env ``mbrl train pilco`` trains on without ``--env``) is the swing-up's
+# torchrl_mbrl.envs.cartpole_swingup.DEFAULT_ENV, re-exported here
 #: The run's independent random streams (spawn_seeds order: append new names at the end).
 SEED_STREAMS = ("env", "action_space", "random_actions", "controller", "gp", "restarts")
 

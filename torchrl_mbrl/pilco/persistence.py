@@ -1,25 +1,34 @@
-"""Saving and resuming a PILCO run: the checkpoint's state, written and read in one place.
+"""Saving and resuming a PILCO run: the checkpoint's state, declared in one place.
 
-:class:`PILCOCheckpoint` is mixed into :class:`~torchrl_mbrl.pilco.PILCO`: it owns what a
+:class:`PILCOCheckpoint` is mixed into :class:`~torchrl_mbrl.pilco.PILCO`: it declares what a
 checkpoint holds (the config, the GP's data and hyperparameters, the controller, the rows,
-the counters and every generator state), :meth:`~PILCOCheckpoint.save` and
-:meth:`~PILCOCheckpoint.load`, and the run's clocks, which a resumed run continues.
+the counters and every generator state) for the one persistence path
+(:class:`~torchrl_mbrl.runs.persistence.CheckpointMixin`: ``save``, and
+:meth:`~PILCOCheckpoint.load` through it), and keeps the run's clocks, which a resumed run
+continues.
 """
 
 from __future__ import annotations
 
 import os
 import time
-from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
 import torch
 
-from torchrl_mbrl._common.serialization import load_checkpoint, save_checkpoint
+from torchrl_mbrl._common.plain import to_plain
 from torchrl_mbrl.pilco.config import PILCOConfig
-from torchrl_mbrl.runs.run_dir import RunDirMixin
+from torchrl_mbrl.runs.persistence import (
+    CheckpointMixin,
+    generator_state,
+    gym_rng_state,
+    module_state,
+    set_generator_state,
+    set_gym_rng_state,
+)
 
 if TYPE_CHECKING:
     from typing_extensions import Self
@@ -30,25 +39,17 @@ if TYPE_CHECKING:
 __all__ = ["PILCOCheckpoint"]
 
 
-def _plain(value: Any) -> Any:
-    # numpy scalars -> Python numbers, arrays -> tensors: what weights_only loading accepts.
-    if isinstance(value, np.ndarray):
-        return torch.from_numpy(np.ascontiguousarray(value))
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return type(value)(_plain(v) for v in value)
-    return value
+class PILCOCheckpoint(CheckpointMixin):
+    """Checkpoint state, :meth:`load` and the resumable clocks of a PILCO run.
 
-
-class PILCOCheckpoint(RunDirMixin):
-    """Checkpoint state, :meth:`save` / :meth:`load` and the resumable clocks of a PILCO run.
-
-    The trainer provides the attributes below (set in its ``__init__``); this class reads
-    and restores them.
+    The trainer provides the attributes below (set in its ``__init__``); this class declares
+    and restores them (:meth:`checkpoint_state`, :meth:`load_checkpoint_state`).
     """
+
+    checkpoint_required: ClassVar[tuple[str, ...]] = (
+        "config", "env_id", "controller", "gp", "inputs", "targets", "rng",
+    )
+    run_dir_x_key: ClassVar[str] = "trial"
 
     config: PILCOConfig
     env: gym.Env
@@ -73,46 +74,61 @@ class PILCOCheckpoint(RunDirMixin):
 
     def _rng_state(self) -> dict[str, Any]:
         """Every generator the run draws from (restored by :meth:`load`)."""
+        env = gym_rng_state(self.env)
         return {
-            "env_np_random": self.env.unwrapped.np_random.bit_generator.state,
-            "action_space": self.env.action_space.np_random.bit_generator.state,
+            "env_np_random": env["np_random"],
+            "action_space": env["action_space"],
             "env_seed_pending": self._env_seed_pending,
-            "random_actions": self._rng.bit_generator.state,
-            "gp": self.gp.generator.get_state(),
-            "restarts": self._restart_generator.get_state(),
+            "random_actions": generator_state(self._rng),
+            "gp": generator_state(self.gp.generator),
+            "restarts": generator_state(self._restart_generator),
         }
 
-    def _set_rng_state(self, state: dict[str, Any]) -> None:
-        self.env.unwrapped.np_random.bit_generator.state = state["env_np_random"]
-        self.env.action_space.np_random.bit_generator.state = state["action_space"]
+    def _set_rng_state(self, state: Mapping[str, Any]) -> None:
+        set_gym_rng_state(
+            self.env, {"np_random": state["env_np_random"], "action_space": state["action_space"]}
+        )
         self._env_seed_pending = state["env_seed_pending"]
-        self._rng.bit_generator.state = state["random_actions"]
-        self.gp.generator.set_state(state["gp"])
-        self._restart_generator.set_state(state["restarts"])
+        set_generator_state(self._rng, state["random_actions"])
+        set_generator_state(self.gp.generator, state["gp"])
+        set_generator_state(self._restart_generator, state["restarts"])
 
-    def save(self, path: str | os.PathLike[str]) -> Path:
-        """Save everything the run needs to continue as the same run to ``path``.
+    def checkpoint_state(self) -> dict[str, Any]:
+        """Everything the run needs to continue as the same run.
 
         The config's dict, env id and seed, the GP's data and hyperparameters, the
         controller, the rows, the counters and every generator state (the env's
         ``np_random`` and action space, the random actions, the GP's subset draws, the
-        restarts). Arrays are stored as tensors and the rest as plain containers, written
-        atomically with :func:`torchrl_mbrl._common.serialization.save_checkpoint`, so
-        :meth:`load` reads the file with ``torch.load(..., weights_only=True)`` and a failing
-        write keeps the previous file.
+        restarts). Arrays are stored as tensors and the rest as plain containers
+        (:func:`~torchrl_mbrl._common.plain.to_plain` with ``leaves="torch"``), so
+        :meth:`load` reads the file with ``torch.load(..., weights_only=True)``.
         """
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        state = {
+
+        def tensors(value: Any) -> Any:
+            return to_plain(value, leaves="torch", sequences="keep")
+
+        return {
             "config": self.config.to_dict(), "env_id": self.env_id, "seed": self.seed,
             "controller_class": type(self.controller).__qualname__,
-            "controller": self.controller.state_dict(),
+            "controller": module_state(self.controller),
             "gp": self.gp.get_state() if self.gp.is_fitted else None,
-            "inputs": _plain(self.inputs), "targets": _plain(self.targets),
-            "rows": _plain(self.history), "trial": self.trial, "env_steps": self.env_steps,
+            "inputs": tensors(self.inputs), "targets": tensors(self.targets),
+            "rows": tensors(self.history), "trial": self.trial, "env_steps": self.env_steps,
             "rng": self._rng_state(),
         }
-        return save_checkpoint(state, path, kind="pilco")
+
+    def load_checkpoint_state(self, state: Mapping[str, Any]) -> None:
+        """Restore :meth:`checkpoint_state` into a freshly built trainer (clocks included)."""
+        self.controller.load_state_dict(state["controller"])
+        if state["gp"] is not None:
+            self.gp.load_state({k: (None if v is None else v.to(self.device))
+                                for k, v in state["gp"].items()})
+        self.inputs = [np.asarray(t.numpy()) for t in state["inputs"]]
+        self.targets = [np.asarray(t.numpy()) for t in state["targets"]]
+        self.trial, self.env_steps = int(state["trial"]), int(state["env_steps"])
+        self._set_rng_state(state["rng"])
+        self.history = [dict(r) for r in state["rows"]]
+        self._clock(self.history[-1] if self.history else None)
 
     @classmethod
     def load(
@@ -155,35 +171,20 @@ class PILCOCheckpoint(RunDirMixin):
                 what this version needs (files from before the config, 0.2: re-create them).
         """
         file = cls.checkpoint_file(path)
-        state = load_checkpoint(
-            file, kind="pilco", loader="PILCO.load",
-            required=("config", "env_id", "controller", "gp", "inputs", "targets", "rng"),
-        )
-        if out_dir is None and Path(path).is_dir():
-            out_dir = path
-        config = PILCOConfig.from_dict(state["config"]).replace(**overrides)
-        if config.controller not in ("rbf", "linear") and controller is None:
-            raise ValueError(
-                f"{file} was trained with a custom controller ({config.controller}): pass one "
-                "of that class as PILCO.load(..., controller=...)."
-            )
-        kwargs: dict[str, Any] = {} if controller is None else {"controller": controller}
-        agent = cls(
-            state["env_id"] if env is None else env, config, seed=state["seed"],
-            device="cpu" if device is None else device, setup=setup, **kwargs,
-        )
-        agent.config = config  # keep the saved controller name (a module passed is renamed)
-        agent.controller.load_state_dict(state["controller"])
-        if state["gp"] is not None:
-            agent.gp.load_state({k: (None if v is None else v.to(agent.device))
-                                 for k, v in state["gp"].items()})
-        agent.inputs = [np.asarray(t.numpy()) for t in state["inputs"]]
-        agent.targets = [np.asarray(t.numpy()) for t in state["targets"]]
-        agent.trial, agent.env_steps = int(state["trial"]), int(state["env_steps"])
-        agent._set_rng_state(state["rng"])
-        rows = [dict(r) for r in state["rows"]]
-        agent._open_run_dir(out_dir, config.to_dict(), title=f"PILCO on {agent.env_id}",
-                            x_key="trial", rows=rows)
-        agent._clock(rows[-1] if rows else None)
-        return agent
 
+        def build(state: dict[str, Any]) -> Self:
+            config = PILCOConfig.from_dict(state["config"]).replace(**overrides)
+            if config.controller not in ("rbf", "linear") and controller is None:
+                raise ValueError(
+                    f"{file} was trained with a custom controller ({config.controller}): pass "
+                    "one of that class as PILCO.load(..., controller=...)."
+                )
+            kwargs: dict[str, Any] = {} if controller is None else {"controller": controller}
+            agent = cls(
+                state["env_id"] if env is None else env, config, seed=state["seed"],
+                device="cpu" if device is None else device, setup=setup, **kwargs,
+            )
+            agent.config = config  # keep the saved controller name (a module passed is renamed)
+            return agent
+
+        return cls.load_with(path, build, out_dir=out_dir)

@@ -88,8 +88,12 @@ class PILCO(PILCOCheckpoint):
             ``progress.csv`` / ``.json``, ``learning_curve.png``, and ``agent.pt`` with
             ``summary.json`` after every trial (trial 0 included); nothing is written without
             it. Every file is written atomically, and the directory's writability is checked
-            before every trial. ``PILCO.load(out_dir)`` resumes the run.
+            before every trial. ``PILCO.load(out_dir)`` resumes the run; a fresh run into a
+            directory that already holds one is refused unless ``overwrite``.
         setup (PILCOSetup, optional): overrides the built-in setup of the id.
+        overwrite (bool): replace the run already in ``out_dir`` (its files are removed);
+            default ``False``: such a directory is refused with
+            :class:`~torchrl_mbrl.runs.guard.RunDirectoryExistsError`.
         **overrides: :class:`PILCOConfig` fields (``num_basis=10``, ``opt_iters=5``, ...);
             an unknown name raises ``TypeError`` naming the closest one. ``controller`` also
             takes a controller module (``moment_match`` and ``forward`` over the augmented
@@ -131,6 +135,7 @@ class PILCO(PILCOCheckpoint):
         device: str | torch.device = "cpu",
         out_dir: str | os.PathLike[str] | None = None,
         setup: PILCOSetup | None = None,
+        overwrite: bool = False,
         **overrides: Any,
     ) -> None:
         env_id = env if isinstance(env, str) else (
@@ -205,7 +210,37 @@ class PILCO(PILCOCheckpoint):
         self.trial = 0
         self.env_steps = 0
         self._clock(None)
-        self._open_run_dir(out_dir, cfg.to_dict(), title=f"PILCO on {env_id}", x_key="trial")
+        self.open_run_dir(out_dir, overwrite=overwrite)
+
+    @classmethod
+    def from_config(
+        cls,
+        env: str | gym.Env,
+        config: PILCOConfig,
+        *,
+        seed: int | None = None,
+        device: str | torch.device = "cpu",
+        out_dir: str | os.PathLike[str] | None = None,
+        overwrite: bool = False,
+    ) -> PILCO:
+        """A fresh trainer on ``env`` with exactly ``config``: the one way the CLI, the
+        registry and the sweep build PILCO (:meth:`torchrl_mbrl.runs.agent.Agent.from_config`).
+
+        Args:
+            env (str or gym.Env): as for :class:`PILCO`.
+            config (PILCOConfig): the run's settings, used as they are.
+
+        Keyword Args:
+            seed, device, out_dir, overwrite: as for :class:`PILCO`.
+
+        Examples:
+            >>> cfg = PILCOConfig.for_env("Pendulum-v1").replace(num_basis=3, progress=False)
+            >>> PILCO.from_config("Pendulum-v1", cfg, seed=0).config == cfg
+            True
+        """
+        if not isinstance(config, PILCOConfig):
+            raise TypeError(f"config must be a PILCOConfig, got {type(config).__name__}.")
+        return cls(env, config, seed=seed, device=device, out_dir=out_dir, overwrite=overwrite)
 
     @property
     def budget_done(self) -> int:

@@ -3,8 +3,10 @@
 The run-directory driver (:func:`~torchrl_mbrl.runs.run_dir.train_cli`), the registry
 (:mod:`torchrl_mbrl.registry`) and the sweep's trials call nothing of an agent but the members
 of :class:`Agent`. :class:`~torchrl_mbrl.runs.run_dir.RunDirMixin` implements the run-directory
-half (``history``, ``write_checkpoint``, ``summary``, ``checkpoint_path``); an algorithm adds
-its ``config``, ``budget_done``, ``learn``, ``save`` and ``load``.
+half (``history``, ``write_checkpoint``, ``summary``, ``checkpoint_path``), and
+:class:`~torchrl_mbrl.runs.persistence.CheckpointMixin` the one ``save``/``load`` path over a
+declared checkpoint state (PETS, PILCO); an algorithm adds its ``config``, ``budget_done``,
+``learn`` and ``from_config``, the one way to build it from a config.
 """
 
 from __future__ import annotations
@@ -74,10 +76,27 @@ class Agent(Protocol):
         """The agent saved at ``path`` (a checkpoint file or a run directory)."""
         ...
 
+    @classmethod
+    def from_config(
+        cls,
+        env: Any,
+        config: Any,
+        *,
+        seed: int | None = None,
+        device: Any = "cpu",
+        out_dir: str | os.PathLike[str] | None = None,
+        overwrite: bool = False,
+    ) -> Any:
+        """A fresh agent on ``env`` (an env id or an env) with exactly ``config`` (the
+        algorithm's config object), seeded by ``seed``, on ``device``, writing its run
+        directory to ``out_dir`` (``None``: none), which is refused when it already holds a
+        run unless ``overwrite``: what the CLI, the registry and the sweep build."""
+        ...
+
 
 _MEMBERS = (
-    "algo_name", "budget_done", "checkpoint_name", "checkpoint_path", "config", "history",
-    "learn", "load", "save", "summary", "write_checkpoint",
+    "algo_name", "budget_done", "checkpoint_name", "checkpoint_path", "config", "from_config",
+    "history", "learn", "load", "save", "summary", "write_checkpoint",
 )
 
 

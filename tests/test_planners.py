@@ -120,21 +120,54 @@ class TestParticleObjective:
 
     def test_values(self):
         r = self.RETURNS
+        # hand-worked: means 5, 6, 7.5; population stds 0, sqrt(18/4), sqrt(475/4)
         torch.testing.assert_close(ParticleObjective("mean")(r), torch.tensor([5.0, 6.0, 7.5]))
         torch.testing.assert_close(
+            ParticleObjective("mean_std", risk_coef=1.0)(r),
+            torch.tensor([5.0, 6.0 - 4.5**0.5, 7.5 - 118.75**0.5]),
+        )
+        torch.testing.assert_close(  # [1, 3]: mean 2, std 1; [0, 4]: mean 2, std 2
+            ParticleObjective("mean_std", risk_coef=0.5)(torch.tensor([[1.0, 3.0], [0.0, 4.0]])),
+            torch.tensor([1.5, 1.0]),
+        )
+        # cvar: the mean of the worst ceil(level * 4) returns
+        torch.testing.assert_close(
             ParticleObjective("cvar", cvar_level=0.5)(r), torch.tensor([5.0, 4.5, 0.0])
+        )
+        torch.testing.assert_close(
+            ParticleObjective("cvar", cvar_level=0.25)(r), torch.tensor([5.0, 3.0, -10.0])
+        )
+        torch.testing.assert_close(  # ceil(0.3 * 4) = 2
+            ParticleObjective("cvar", cvar_level=0.3)(r), torch.tensor([5.0, 4.5, 0.0])
         )
         torch.testing.assert_close(ParticleObjective("worst")(r), torch.tensor([5.0, 3.0, -10.0]))
         torch.testing.assert_close(
             ParticleObjective("cvar", cvar_level=1.0)(r), ParticleObjective("mean")(r)
         )
-        torch.testing.assert_close(
-            ParticleObjective("cvar", cvar_level=0.01)(r), ParticleObjective("worst")(r)
-        )
-        std = r.std(dim=-1, correction=0)
-        torch.testing.assert_close(
-            ParticleObjective("mean_std", risk_coef=2.0)(r), r.mean(-1) - 2.0 * std
-        )
+
+    @pytest.mark.parametrize("kind, kwargs", [
+        ("mean", {}), ("mean_std", {"risk_coef": 0.7}), ("mean_std", {"risk_coef": -1.3}),
+        ("cvar", {"cvar_level": 0.2}), ("cvar", {"cvar_level": 0.65}), ("worst", {}),
+    ])
+    def test_values_match_a_plain_python_loop(self, kind, kwargs):
+        import statistics
+
+        returns = torch.randn(3, 5, 7, generator=torch.Generator().manual_seed(0),
+                              dtype=torch.float64)  # [B, N, P]
+
+        def reference(row: list[float]) -> float:
+            if kind == "mean":
+                return statistics.fmean(row)
+            if kind == "mean_std":
+                return statistics.fmean(row) - kwargs["risk_coef"] * statistics.pstdev(row)
+            if kind == "cvar":
+                tail = sorted(row)[: max(1, math.ceil(kwargs["cvar_level"] * len(row) - 1e-9))]
+                return statistics.fmean(tail)
+            return min(row)
+
+        expected = [[reference(row) for row in cand] for cand in returns.tolist()]
+        torch.testing.assert_close(ParticleObjective(kind, **kwargs)(returns),
+                                   torch.tensor(expected, dtype=torch.float64))
 
     def test_epistemic_penalty_and_bonus(self):
         # same mean; candidate 0's two members disagree (member means 1 and 9), 1's agree.
@@ -458,10 +491,18 @@ class TestPETSPlanner:
     def test_seeded_planner_is_deterministic(self):
         env = small_model_env()
         obs = TensorDict({"observation": torch.tensor([0.0, 0.1, 0.0, 0.0])}, [])
-        a1 = small_planner(env, seed=3)(obs.clone())["action"]
+        p1 = small_planner(env, seed=3)
+        a1 = p1(obs.clone())["action"]
         env2 = small_model_env()
-        a2 = small_planner(env2, seed=3)(obs.clone())["action"]
-        torch.testing.assert_close(a1, a2)
+        p2 = small_planner(env2, seed=3)
+        a2 = p2(obs.clone())["action"]
+        torch.testing.assert_close(a1, a2, rtol=0, atol=0)
+        assert torch.equal(p1.last_plan, p2.last_plan)
+        # another seed (same model, same model env seed) plans something else
+        p3 = small_planner(small_model_env(), seed=4)
+        a3 = p3(obs.clone())["action"]
+        assert not torch.equal(p3.last_plan, p1.last_plan)
+        assert not torch.equal(a3, a1)
 
 
 class TestTopCandidatesRename:
@@ -504,3 +545,117 @@ class TestTopCandidatesRename:
                            generator=torch.Generator().manual_seed(0))
         draws = opt.sample(torch.zeros(4, 3, 2), torch.full((4, 3, 2), 0.5), 6)
         assert draws.shape == (4, 6, 3, 2) and draws.abs().max() <= 1.0
+
+
+# --------------------------------------------------------------------------------------------
+class TestPlannerObjects:
+    """PETSPlanner(model_env, optimizer, objective): objects in, as mbrl-lib's agents take them."""
+
+    OBS = TensorDict({"observation": torch.tensor([0.0, 0.1, 0.0, 0.0])}, [])
+
+    @pytest.mark.parametrize("name", ["cem", "icem"])
+    def test_objects_plan_what_the_flat_keywords_plan(self, name):
+        from torchrl_mbrl.planners import make_optimizer
+
+        flat = small_planner(small_model_env(), optimizer=name, objective="cvar",
+                             cvar_level=0.5)
+        opt = make_optimizer(name, 1, 5, optim_steps=2, num_candidates=16, top_k=4)
+        objects = PETSPlanner(small_model_env(), opt, ParticleObjective("cvar", cvar_level=0.5),
+                              num_particles=4, seed=0)
+        assert objects.optimizer is opt and opt.generator is objects.generator
+        assert objects.settings() == flat.settings()
+        for _ in range(3):  # warm-started calls (iCEM carries its top candidates over)
+            a, b = flat(self.OBS.clone())["action"], objects(self.OBS.clone())["action"]
+            assert torch.equal(a, b) and torch.equal(flat.last_plan, objects.last_plan)
+        assert objects.planning_horizon == 5 and objects.num_candidates == 16
+
+    def test_a_custom_optimizer_plugs_in(self):
+        from torchrl_mbrl.planners import OptimResult, TrajectoryOptimizer
+
+        class RandomShooting(TrajectoryOptimizer):
+            name = "random_shooting"
+
+            def __init__(self, action_dim, horizon, num_candidates):
+                self.action_dim, self.horizon, self.init_std = action_dim, horizon, 1.0
+                self.num_candidates, self.generator = num_candidates, None
+
+            def optimize(self, score_fn, init_mean, init_std=None, prev_top=None):
+                b = init_mean.shape[0]
+                u = 2 * torch.rand(b, self.num_candidates, self.horizon, self.action_dim,
+                                   generator=self.generator) - 1
+                scores = score_fn(u)
+                best = scores.argmax(1)
+                top = u[torch.arange(b), best]
+                return OptimResult(mean=top, std=torch.ones_like(top), best=top,
+                                   best_score=scores.max(1).values, top_candidates=top[:, None],
+                                   solution=top, num_evaluated=self.num_candidates,
+                                   top_score_mean=scores.max(1).values)
+
+            def settings(self):
+                return dict(planning_horizon=self.horizon, optim_steps=1,
+                            num_candidates=self.num_candidates, top_k=1, alpha=0.0,
+                            init_std=1.0, min_std=1.0, return_mode="best")
+
+            def evaluations_per_call(self):
+                return self.num_candidates
+
+        env = double_integrator(low=-1.0, high=1.0)
+        planner = PETSPlanner(env, RandomShooting(1, 5, 64), num_particles=1, seed=0)
+        action = planner(TensorDict({"observation": torch.tensor([-1.0, 0.0])}, []))["action"]
+        assert float(action) > 0.0  # pushes towards the origin
+        assert planner.settings()["optimizer"] == "random_shooting"
+        assert planner.last_info["model_rows"] == 64 * 5
+
+    def test_refusals(self):
+        env = double_integrator()
+        cem = CEMOptimizer(1, 5, num_candidates=16, top_k=4)
+        with pytest.raises(TypeError, match=r"unexpected keyword.*horizon"):
+            PETSPlanner(env, horizon=5)
+        with pytest.raises(TypeError, match="settings of the optimizer"):
+            PETSPlanner(env, cem, planning_horizon=5)
+        with pytest.raises(TypeError, match="settings of the objective"):
+            PETSPlanner(env, cem, ParticleObjective("cvar"), cvar_level=0.5)
+        seeded = CEMOptimizer(1, 5, num_candidates=16, top_k=4,
+                              generator=torch.Generator().manual_seed(0))
+        with pytest.raises(ValueError, match="own generator"):
+            PETSPlanner(env, seeded, seed=1)
+        with pytest.raises(ValueError, match="2-dim actions"):
+            PETSPlanner(env, CEMOptimizer(2, 5, num_candidates=16, top_k=4))
+
+
+class TestParticleRollout:
+    def test_fast_and_tensordict_paths_agree(self):
+        from torchrl.envs import StepCounter, TransformedEnv
+
+        from torchrl_mbrl.planners import ParticleRollout
+
+        base = small_model_env(propagation="expectation")  # deterministic: both paths agree
+        fast = ParticleRollout(base, num_particles=3)
+        via_td = ParticleRollout(TransformedEnv(base, StepCounter()), num_particles=3)
+        assert (fast.path, via_td.path) == ("step_tensors", "rollout")
+        obs = torch.randn(2, 4, generator=torch.Generator().manual_seed(0)) * 0.1
+        actions = 6 * torch.rand(2, 5, 4, 1, generator=torch.Generator().manual_seed(1)) - 3
+        outs = [r(obs, actions, propagation="expectation", discount=0.9,
+                  generator=torch.Generator().manual_seed(2),
+                  terminal_value=lambda s: s[:, 0]) for r in (fast, via_td)]
+        for key in ("returns", "final_state", "done", "terminal", "members"):
+            torch.testing.assert_close(getattr(outs[0], key), getattr(outs[1], key))
+        assert outs[0].returns.shape == (2, 5, 3) and outs[0].model_rows == 2 * 5 * 3 * 4
+        with pytest.raises(ValueError, match="step_tensors"):
+            via_td(obs, actions, propagation="expectation", generator=None, record=True)
+
+    def test_record_keeps_every_step(self):
+        from torchrl_mbrl.planners import ParticleRollout
+
+        env = double_integrator()
+        rollout = ParticleRollout(env, num_particles=2)
+        obs = torch.tensor([[1.0, 0.0]])
+        actions = torch.full((1, 1, 3, 1), 0.5)
+        out = rollout(obs, actions, propagation="tsinf", generator=None, record=True,
+                      discount=0.5)
+        assert out.states.shape == (1, 1, 2, 4, 2) and out.rewards.shape == (1, 1, 2, 3)
+        torch.testing.assert_close(out.states[..., 0, :], obs.expand(1, 1, 2, 2))
+        torch.testing.assert_close(out.states[..., -1, :], out.final_state)
+        # the recorded rewards are undiscounted; the return is their discounted sum
+        weights = torch.tensor([1.0, 0.5, 0.25])
+        torch.testing.assert_close(out.returns, (out.rewards * weights).sum(-1))

@@ -7,9 +7,11 @@
   Public names of the private shared modules (``torchrl_mbrl._common.*``) are fine; a module
   may import its own names.
 
-Each check reports every offender in one message. The modules other helpers of the redesign
-are still splitting are listed in ``KNOWN_*``: their check is ``xfail`` until they land (the
-``*_has_no_new_offender`` tests keep every other module to the rule meanwhile).
+- no module of the two packages imports one of the old module paths kept as aliases for
+  users (``torchrl_mbrl.config``, ``torchrl_mbrl.lenses``, ...): in-package code imports the
+  module that defines a name.
+
+Each check reports every offender in one message.
 """
 
 from __future__ import annotations
@@ -26,18 +28,11 @@ MAX_LINES = 700
 MAX_MBPO_LINES = 600
 MBPO_ALGORITHM = ROOT / "sb3_mbrl" / "mbpo" / "mbpo.py"
 
-# Offenders in modules that other helpers own and are splitting in this phase (remove the
-# entries, the xfail marks and these sets once they land).
-KNOWN_LONG = {
-    "sb3_mbrl/mbpo.py",
-    "torchrl_mbrl/pets.py",
-    "torchrl_mbrl/pilco/trainer.py",
-    "torchrl_mbrl/planners/pets_planner.py",
-    "torchrl_mbrl/value.py",
-}
-KNOWN_PRIVATE = {
-    "sb3_mbrl/mbpo.py",
-    "sb3_mbrl/value.py",
+#: old module paths that stay importable for users as thin re-exporting aliases
+ALIASES = {
+    "torchrl_mbrl.config", "torchrl_mbrl.io", "torchrl_mbrl.checks", "torchrl_mbrl._lazy",
+    "torchrl_mbrl.experiment", "torchrl_mbrl.lenses", "torchrl_mbrl.lens_report",
+    "torchrl_mbrl.value", "sb3_mbrl.value",
 }
 
 
@@ -151,15 +146,8 @@ def _files(offenders: list[str]) -> set[str]:
 
 
 # --- sizes ------------------------------------------------------------------------------------
-@pytest.mark.xfail(strict=False, reason="other helpers are splitting: " + ", ".join(
-    sorted(KNOWN_LONG)))
 def test_no_module_over_700_lines() -> None:
     offenders = long_modules()
-    assert not offenders, f"modules over {MAX_LINES} lines: " + "; ".join(offenders)
-
-
-def test_size_has_no_new_offender() -> None:
-    offenders = [o for o in long_modules() if _files([o]) - KNOWN_LONG]
     assert not offenders, f"modules over {MAX_LINES} lines: " + "; ".join(offenders)
 
 
@@ -171,16 +159,36 @@ def test_mbpo_algorithm_file_is_sac_sized() -> None:
 
 
 # --- private names ----------------------------------------------------------------------------
-@pytest.mark.xfail(strict=False, reason="other helpers are making these public: " + ", ".join(
-    sorted(KNOWN_PRIVATE)))
 def test_no_private_name_from_another_module() -> None:
     offenders = private_offenders()
     assert not offenders, "private names taken from another module:\n" + "\n".join(offenders)
 
 
-def test_private_names_have_no_new_offender() -> None:
-    offenders = [o for o in private_offenders() if _files([o]) - KNOWN_PRIVATE]
-    assert not offenders, "private names taken from another module:\n" + "\n".join(offenders)
+# --- aliases ----------------------------------------------------------------------------------
+def alias_imports(path: Path) -> list[str]:
+    """``file:line: module`` for each import of an alias module by ``path``."""
+    out = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        names = []
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            names = [node.module, *(f"{node.module}.{a.name}" for a in node.names)]
+        out += [f"{_rel(path)}:{node.lineno}: {n}" for n in names if n in ALIASES]
+    return out
+
+
+def test_package_code_does_not_import_the_alias_modules() -> None:
+    offenders = [
+        use for path in _modules() if _dotted(path) not in ALIASES for use in alias_imports(path)
+    ]
+    assert not offenders, "in-package imports of alias modules:\n" + "\n".join(offenders)
+
+
+def test_every_alias_module_is_a_thin_re_export() -> None:
+    for name in sorted(ALIASES):
+        path = ROOT.joinpath(*name.split(".")).with_suffix(".py")
+        assert len(path.read_text().splitlines()) <= 12, f"{name} holds code: move it"
 
 
 # --- the checker itself -------------------------------------------------------------------------

@@ -192,12 +192,20 @@ def test_cli_without_ray_names_the_extra(monkeypatch, capsys):
 def test_report_of_a_single_run_dir_goes_to_the_per_run_report(tmp_path, capsys):
     from torchrl_mbrl.cli import main
 
-    (tmp_path / "progress.json").write_text("[]")
-    try:
-        import torchrl_mbrl.diagnostics.report  # noqa: F401  (issue 17's per-run report)
-    except ImportError:
-        assert main(["report", str(tmp_path)]) == 2
-        assert "per-run report" in capsys.readouterr().out
+    # a run directory (progress.json with lens rows, no sweep.json): mbrl report writes the
+    # run's lens report into it (diagnostics.report.report_run), not a sweep's summary
+    rows = [{"episode": i, "env_steps": 100 * i, "fidelity/fresh_mse": 1.0 / i,
+             "decision/exploitation_gap": 2.0 * i} for i in (1, 2, 3)]
+    (tmp_path / "progress.json").write_text(json.dumps(rows))
+    assert main(["report", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "lenses.md" in out and "lens_fidelity.png" in out and "lens_decision.png" in out
+    assert "lens_uncertainty.png" not in out  # no uncertainty key logged: no figure
+    assert "fidelity/fresh_mse" in (tmp_path / "lenses.md").read_text()
+    assert (tmp_path / "lens_fidelity.png").stat().st_size > 1000
+    assert (tmp_path / "lens_decision.png").stat().st_size > 1000
+    assert not (tmp_path / "summary.csv").exists() and not (tmp_path / "report.md").exists()
+    # neither a sweep nor a run directory: refused
     with pytest.raises(SystemExit):
         main(["report", str(tmp_path / "nothing-here")])
 

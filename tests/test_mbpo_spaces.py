@@ -125,7 +125,23 @@ class TestSACSignature:
         model.learn(150)
         model.replay_buffer.device = torch.device("meta")  # SAC's buffer only stores it
         assert model.replay_buffer.device == torch.device("meta")
-        assert model.model_pool.rows()["actions"].device.type == "cpu"
+        # the model side reads the buffer's numpy arrays and works on the agent's device: a
+        # refit and a branch rollout after the change run and fill the pool on the CPU
+        before = model.model_pool.rows()["actions"].clone()
+        model.train_dynamics_model()
+        stats = model.generate_branches()
+        assert stats["branch_transitions"] > 0
+        rows = model.model_pool.rows()
+        assert {t.device.type for t in rows.values()} == {"cpu"}
+        assert torch.isfinite(rows["actions"]).all() and torch.isfinite(rows["rewards"]).all()
+        assert not torch.equal(rows["actions"], before)  # new rows, not the old ones
+        assert next(model.dynamics_model.parameters()).device.type == "cpu"
+        assert next(model.policy.parameters()).device.type == "cpu"
+        # SAC's minibatch lands on the buffer's device, as SAC's own sample does: real rows
+        # and the pool's model rows alike
+        batch = model.mixed_buffer.sample(32)
+        assert model.mixed_buffer.num_real_samples(32) < 32
+        assert batch.actions.device.type == "meta" and batch.rewards.device.type == "meta"
 
     def test_optimize_memory_usage_as_sac(self) -> None:
         model = MBPO(

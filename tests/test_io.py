@@ -66,11 +66,23 @@ class TestAtomicWrite:
 
 class TestCheckpoints:
     def test_round_trip_kind_and_version(self, tmp_path: Path) -> None:
-        path = save_checkpoint({"w": torch.arange(3), "cfg": {"a": [1, 2.5, None]}},
-                               tmp_path / "x.pt", kind="pilco")
+        from importlib.metadata import version
+
+        w = torch.tensor([[0.1, -2.5, 3e-8], [1e30, -0.0, 7.25]], dtype=torch.float64)
+        saved = {"w": w, "i": torch.arange(3), "cfg": {"a": [1, 2.5, None]}}
+        path = save_checkpoint(saved, tmp_path / "x.pt", kind="pilco")
+        assert path == tmp_path / "x.pt"
+        assert set(saved) == {"w", "i", "cfg"}  # the caller's dict gets no header
         state = load_checkpoint(path, kind="pilco")
+        assert state["w"].dtype == torch.float64 and state["w"].shape == (2, 3)
+        assert torch.equal(state["w"], w) and state["w"][1, 1].signbit()  # bit for bit
+        assert state["i"].dtype == torch.int64 and state["i"].tolist() == [0, 1, 2]
         assert state["cfg"] == {"a": [1, 2.5, None]}
-        assert checkpoint_version(state)
+        assert checkpoint_version(state) == version("torchrl-mbrl")
+        assert checkpoint_version({"w": w}) is None  # a state without the header
+        # the kind travels with the file: another algorithm's loader is refused
+        with pytest.raises(CheckpointError, match=r"is a pilco file .*not a pets file"):
+            load_checkpoint(path, kind="pets")
 
     def test_unsafe_state_refused_before_writing(self, tmp_path: Path) -> None:
         with pytest.raises(TypeError, match="store arrays as tensors"):

@@ -281,9 +281,14 @@ class TestFiles:
     @pytest.mark.parametrize("loader", LOADERS)
     @pytest.mark.parametrize("other", LOADERS)
     def test_wrong_algorithm_names_the_right_loader(self, files, loader, other) -> None:
-        if loader == other:
+        import re
+
+        if loader == other:  # its own file: read, and built as that loader's class
+            loaded = _loader(loader)(files[other])
+            assert type(loaded) is {"PETS.load": PETS, "PILCO.load": PILCO,
+                                    "DynamicsModel.load": DynamicsModel}[loader]
             return
-        with pytest.raises(CheckpointError, match=f"use {other} instead of {loader}"):
+        with pytest.raises(CheckpointError, match=re.escape(f"use {other} instead of {loader}")):
             _loader(loader)(files[other])
 
     @pytest.mark.parametrize("loader", LOADERS)

@@ -152,12 +152,27 @@ class TestPropagation:
         obs, act = torch.randn(6, 5, 3, generator=g), torch.rand(6, 5, 1, generator=g)
         nxt, reward, spread = model.elite_mean_step(obs, act)
         assert nxt.shape == (6, 5, 3) and reward.shape == (6, 5) and spread.shape == (6, 5)
-        pred = model.predict(obs.reshape(30, 3), act.reshape(30, 1))
+        # reference: each elite member on its own (a Python loop over the members), its
+        # next-obs and reward means in env units, then their plain average and spread
+        flat_obs, flat_act = obs.reshape(30, 3), act.reshape(30, 1)
+        means, _ = model.ensemble(model._norm_inputs(flat_obs, flat_act))  # [E, 30, 4]
+        elites = [int(e) for e in model.elite_indices]
+        members = [means[e] * model.target_std + model.target_mean for e in elites]
+        next_ref = sum(flat_obs + m[:, :3] for m in members) / len(members)
+        reward_ref = sum(m[:, 3] for m in members) / len(members)
+        torch.testing.assert_close(nxt.reshape(30, 3), next_ref)
+        torch.testing.assert_close(reward.reshape(30), reward_ref)
+        # disagreement: per obs dim, the members' population variance in units of that dim's
+        # training std, averaged over the dims, square-rooted
+        spread_ref = torch.zeros(30)
+        for j in range(3):
+            units = [m[:, j] / model.target_std[j] for m in members]
+            centre = sum(units) / len(units)
+            spread_ref += sum((u - centre) ** 2 for u in units) / len(units) / 3
+        torch.testing.assert_close(spread.reshape(30), spread_ref.sqrt())
+        # and the mean agrees with predict()'s elite mixture mean
+        pred = model.predict(flat_obs, flat_act)
         torch.testing.assert_close(nxt.reshape(30, 3), pred.next_obs_mean)
-        torch.testing.assert_close(reward.reshape(30), pred.reward_mean)
-        # epistemic variance in normalised target units, averaged over the obs dims
-        normalised = pred.epistemic_var / model.target_std[:3].pow(2)
-        torch.testing.assert_close(spread.reshape(30), normalised.mean(-1).sqrt())
         # far outside the training inputs the elites disagree much more than inside them
         _, _, far = model.elite_mean_step(torch.full((1, 3), 8.0), torch.ones(1, 1))
         assert far.item() > 5 * spread.median().item()

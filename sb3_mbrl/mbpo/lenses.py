@@ -14,14 +14,12 @@ import torch as th
 
 from sb3_mbrl.buffers import num_real, real_indices
 from torchrl_mbrl._common.nonfinite import NonFiniteError
-from torchrl_mbrl.diagnostics.lenses import (
-    LENS_KEYS,
-    OPEN_LOOP_HORIZONS,
-    decision_metrics,
-    model_lens_metrics,
+from torchrl_mbrl.diagnostics.lenses import LENS_KEYS, DecisionEvidence, lens_row
+from torchrl_mbrl.diagnostics.probes import (
+    LensModel,
+    fresh_prediction,
     model_spread,
-    off_support_fraction,
-    open_loop_metrics,
+    pooled_open_loop_metrics,
 )
 from torchrl_mbrl.models.branches import take_rows
 
@@ -110,16 +108,20 @@ class LensMixin:
     ) -> dict[str, float]:
         """
         The three lenses of the current :attr:`dynamics_model` on the newest ``env_steps``
-        real env steps (:mod:`torchrl_mbrl.diagnostics.lenses`' keys; ``learn`` calls it before
-        each refit
-        with the steps since the last fit, which the model has not seen).
+        real env steps (:mod:`torchrl_mbrl.diagnostics.lenses`' keys, assembled by its one
+        orchestration, :func:`~torchrl_mbrl.diagnostics.lenses.lens_row`; ``learn`` calls it
+        before each refit with the steps since the last fit, which the model has not seen).
+        A model that is no :class:`~torchrl_mbrl.diagnostics.probes.LensModel` (a custom
+        ``dynamics_model_class`` with only the fit/sample contract) gets no lens keys.
 
         - ``fidelity/fresh_*``, ``uncertainty/*``: one-step predictions of those transitions
-          (:func:`~torchrl_mbrl.diagnostics.lenses.model_lens_metrics`, standardised target units);
+          (:func:`~torchrl_mbrl.diagnostics.probes.fresh_prediction`, standardised target
+          units);
         - ``fidelity/open_loop_rmse_h{h}``: the model rolled open-loop under the executed
           actions along the executed trajectory (env units), from start states of every
           contiguous piece of it (episode ends break it; per env), the pieces' RMSEs pooled
-          per horizon weighted by their windows;
+          per horizon weighted by their windows
+          (:func:`~torchrl_mbrl.diagnostics.probes.pooled_open_loop_metrics`);
         - ``decision/*``: from up to ``max_starts`` real start states ``s_t`` of those steps
           (evenly spaced among the eligible ones), ``num_particles`` model branches of
           ``lens_horizon`` steps each under the current stochastic policy (TS1 and the
@@ -147,7 +149,7 @@ class LensMixin:
         if steps < 1 or self.replay_buffer is None or num_real(self.replay_buffer) < 1:
             return {}
         model, layout, gen = self.dynamics_model, self._layout, self._lens_generator
-        if not all(hasattr(model, a) for a in ("predict", "target_std", "input_mean")):
+        if not isinstance(model, LensModel):
             # a custom dynamics_model_class with only the fit/sample contract
             _LOG.warning("MBPO lenses: %s has no predict/target_std: no lens keys logged.",
                          type(model).__name__)
@@ -156,28 +158,13 @@ class LensMixin:
         (obs, act, nxt, rew, _), segments = self._fresh_segments(steps)
         state, next_state = layout.state(obs).to(**to), layout.state(nxt).to(**to)
         action = self._unscale_action(th.as_tensor(act, **to))
-        out = dict(model_lens_metrics(model, state, action, next_state))
-
+        fresh = fresh_prediction(model, state, action, next_state)
         # fidelity: open-loop along each contiguous piece, pooled per horizon
-        sq_sum: dict[str, float] = {}
-        windows: dict[str, int] = {}
-        for rows, _ in segments:
-            seg_obs = th.cat([state[rows], next_state[rows[-1:]]])
-            try:
-                piece = open_loop_metrics(model, seg_obs, action[rows], generator=gen)
-            except NonFiniteError:
-                continue  # a model that diverges here has no finite open-loop error to pool
-            if not piece:
-                continue
-            h_max = max(int(k.rsplit("_h", 1)[1]) for k in piece)
-            count = min(32, len(rows) - h_max + 1)  # open_loop_metrics' windows (max_starts)
-            for key, value in piece.items():
-                sq_sum[key] = sq_sum.get(key, 0.0) + count * value**2
-                windows[key] = windows.get(key, 0) + count
-        for h in OPEN_LOOP_HORIZONS:
-            key = f"fidelity/open_loop_rmse_h{h}"
-            if windows.get(key):
-                out[key] = math.sqrt(sq_sum[key] / windows[key])
+        open_loop = pooled_open_loop_metrics(
+            model,
+            ((th.cat([state[rows], next_state[rows[-1:]]]), action[rows]) for rows, _ in segments),
+            generator=gen,
+        )
 
         # decision: model branches vs the real continuation from the same start states
         horizon = self.config.lens_horizon
@@ -188,7 +175,7 @@ class LensMixin:
                     starts.append(rows[i])
                     realised.append(float(rew[rows[i : i + horizon]].sum()))
         if not starts:
-            return out
+            return lens_row(fresh, open_loop=open_loop)
         pick = np.unique(np.linspace(0, len(starts) - 1, min(max_starts, len(starts))).round())
         pick = pick.astype(int)
         start_rows = np.asarray(starts)[pick]
@@ -211,18 +198,19 @@ class LensMixin:
                 queries.append((step.state[alive], step.env_action[alive]))
                 ret += th.where(alive, step.reward, th.zeros_like(step.reward))
         predicted_return = float(ret.reshape(len(start_rows), num_particles).mean())
-        off_support = None
+        query_spread = reference_spread = None  # no off-support key without them
         reference = self._lens_reference_rows(steps)
         if reference is not None and queries:
             try:
                 query_spread = model_spread(
                     model, th.cat([q[0] for q in queries]), th.cat([q[1] for q in queries])
                 )
-                off_support = off_support_fraction(query_spread, model_spread(model, *reference))
+                reference_spread = model_spread(model, *reference)
             except NonFiniteError:
-                off_support = None
-        out.update(decision_metrics(predicted_return, realised_return, off_support=off_support))
-        return out
+                query_spread = reference_spread = None
+        decision = DecisionEvidence(predicted_return, realised_return,
+                                    query_spread=query_spread, reference_spread=reference_spread)
+        return lens_row(fresh, open_loop=open_loop, decision=decision)
 
     def _lens_reference_rows(
         self, fresh_steps: int, max_rows: int = 4096

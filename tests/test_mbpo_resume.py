@@ -183,6 +183,7 @@ def test_sb3_mbrl_imports_only_the_ground_floor() -> None:
         "torchrl_mbrl.models.config", "torchrl_mbrl.models.dynamics",
         "torchrl_mbrl.models.termination", "torchrl_mbrl.envs.tasks",
         "torchrl_mbrl.envs.wrappers", "torchrl_mbrl.diagnostics.lenses",
+        "torchrl_mbrl.diagnostics.probes", "torchrl_mbrl._common.plain",
         "torchrl_mbrl.data.pool", "torchrl_mbrl.models.branches",
     }  # fmt: skip
     root = Path(__file__).resolve().parents[1] / "sb3_mbrl"

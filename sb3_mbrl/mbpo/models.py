@@ -10,6 +10,7 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.vec_env import VecNormalize
 
+from torchrl_mbrl.envs.tasks import Task, get_task
 from torchrl_mbrl.models.branches import BranchRows, obs_map, rollout_branches
 
 __all__ = ["ModelMixin"]
@@ -32,8 +33,6 @@ class ModelMixin:
         full_dim = self._layout.dim(self._layout.vector_keys)
         task = None
         if self._env_id is not None:
-            from torchrl_mbrl.envs.tasks import get_task
-
             try:
                 task = get_task(self._env_id)
             except KeyError:
@@ -48,7 +47,7 @@ class ModelMixin:
                 )
             task = None
         if fn is not None:
-            if hasattr(fn, "termination") and hasattr(fn, "obs_dim"):  # a Task
+            if isinstance(fn, Task):
                 return fn, fn.termination, None
             if not callable(fn):
                 raise TypeError(f"termination_fn must be callable or a Task, got {type(fn)}.")

@@ -27,6 +27,7 @@ from stable_baselines3.common.type_aliases import GymEnv
 from sb3_mbrl.mbpo.config import MBPOConfig
 from sb3_mbrl.mbpo.envs import make_env_for
 from sb3_mbrl.mbpo.schedule import check_schedule
+from torchrl_mbrl._common.plain import from_plain, to_plain
 from torchrl_mbrl._common.serialization import (
     CheckpointError,
     atomic_write,
@@ -170,35 +171,6 @@ def check_agent_zip(path: pathlib.Path) -> None:
         )
 
 
-def _plain(value: Any, where: str) -> Any:
-    """``value`` as JSON data (tuples -> lists, ``torch.dtype`` tagged); else ``TypeError``."""
-    if value is None or isinstance(value, (bool, int, float, str)):
-        return value
-    if isinstance(value, th.dtype):
-        return {"__torch_dtype__": str(value).removeprefix("torch.")}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v, f"{where}[{i}]") for i, v in enumerate(value)]
-    if isinstance(value, Mapping) and all(isinstance(k, str) for k in value):
-        return {k: _plain(v, f"{where}[{k!r}]") for k, v in value.items()}
-    raise TypeError(
-        f"{where} is a {type(value).__name__}, not plain data: the dynamics model's "
-        "constructor arguments cannot be stored safely"
-    )
-
-
-def _unplain(value: Any) -> Any:
-    if isinstance(value, dict):
-        if set(value) == {"__torch_dtype__"}:
-            dtype = getattr(th, str(value["__torch_dtype__"]), None)
-            if not isinstance(dtype, th.dtype):
-                raise ValueError(f"unknown torch dtype {value['__torch_dtype__']!r}")
-            return dtype
-        return {k: _unplain(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_unplain(v) for v in value]
-    return value
-
-
 def existing_zip_path(path: str | os.PathLike[str]) -> pathlib.Path:
     """``path``, or ``path.zip`` when only that exists (as SB3's loader resolves it)."""
     path = pathlib.Path(path)
@@ -209,8 +181,6 @@ def existing_zip_path(path: str | os.PathLike[str]) -> pathlib.Path:
     if not path.is_file():
         raise FileNotFoundError(f"no such file: {str(path)!r}")
     return path
-
-
 
 
 def read_zip_dynamics(path: pathlib.Path) -> dict[str, Any]:
@@ -253,7 +223,6 @@ def read_zip_dynamics(path: pathlib.Path) -> dict[str, Any]:
             f"dynamics-model entries ({err})"
         ) from err
     return state
-
 
 
 def zip_plain_data(path: pathlib.Path) -> dict[str, Any]:
@@ -569,7 +538,10 @@ class PersistenceMixin:
             "learn_reward": True,
             "seed": int(getattr(model, "seed", 0 if self.seed is None else self.seed)),
             "task": None if task is None else str(task.env_id),
-            "kwargs": _plain(kwargs, "ensemble_kwargs"),
+            "kwargs": to_plain(
+                kwargs, leaves="strict", where="ensemble_kwargs",
+                why="the dynamics model's constructor arguments cannot be stored safely",
+            ),
         }
 
     def _dynamics_config_or_reason(self) -> dict[str, Any]:
@@ -666,7 +638,7 @@ class PersistenceMixin:
                 device=device,
                 seed=config["seed"],
                 task=task,
-                **_unplain(config["kwargs"]),
+                **from_plain(config["kwargs"]),
             )
             model.load_state_dict(state["state_dict"])
         except (KeyError, TypeError, ValueError, RuntimeError) as err:

@@ -19,26 +19,14 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.buffers import ReplayBuffer
 
+from torchrl_mbrl._common.plain import from_plain, to_plain
+
 __all__ = ["RESUME_ENTRIES", "ResumeStateMixin"]
 
 RESUME_ENTRY = "resume_state.json"
 RESUME_ARRAYS_ENTRY = "resume_arrays.npz"
 RESUME_POOL_ENTRY = "resume_model_pool.pt"  # not .pth: SB3's loader reads those as params
 RESUME_OBJECTS_ENTRY = "resume_objects.pkl"
-
-
-def _py(value: Any) -> Any:
-    """JSON-able copy of ``value`` (tuples -> lists, numpy scalars -> Python)."""
-    if isinstance(value, (tuple, list)):
-        return [_py(v) for v in value]
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
-
-
-def _tuples(value: Any) -> Any:
-    """Inverse of :func:`_py` for ``random.getstate()`` (nested lists -> tuples)."""
-    return tuple(_tuples(v) for v in value) if isinstance(value, list) else value
 
 
 def _buffer_state(rb: ReplayBuffer, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
@@ -108,8 +96,8 @@ class ResumeStateMixin:
             "format": 1,
             # the env has just started an episode from a seeded reset that load repeats
             "exact": bool(self._fresh_episode and self.n_envs == 1),
-            "numpy_global": [np_state[0], *[_py(v) for v in np_state[2:]]],  # type: ignore[index]
-            "python_random": _py(random.getstate()),
+            "numpy_global": [np_state[0], *to_plain(np_state[2:], leaves="python")],  # type: ignore[index]
+            "python_random": to_plain(random.getstate(), leaves="python"),
             "action_space": self.action_space.np_random.bit_generator.state,
             "replay_buffer": buffer,
         }
@@ -157,6 +145,6 @@ class ResumeStateMixin:
         kind, *rest = state["numpy_global"]
         np.random.set_state((kind, arrays["rng/numpy_global"], *rest))  # noqa: NPY002
         th.set_rng_state(th.from_numpy(arrays["rng/torch_global"].copy()))
-        random.setstate(_tuples(state["python_random"]))
+        random.setstate(from_plain(state["python_random"], sequences="tuple"))
         self._resumed = True
         return True

@@ -105,6 +105,37 @@ class TestKillAndResume:
         assert resumed.replay_buffer.size() == 200
 
 
+class TestRunDirectoryGuard:
+    def test_a_fresh_agent_never_silently_replaces_a_run(self, tmp_path: Path) -> None:
+        import zipfile
+
+        from torchrl_mbrl.runs.guard import RunDirectoryExistsError
+
+        run = tmp_path / "run"
+        config = MBPOConfig().replace(**{**SMALL, "rollout_schedule": (1,)})
+        MBPO("MlpPolicy", "Pendulum-v1", seed=0, out_dir=run, **SMALL).learn(100)
+        files = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+        assert "agent.zip" in files and "progress.json" in files
+        with pytest.raises(RunDirectoryExistsError, match="overwrite=True"):
+            MBPO("MlpPolicy", "Pendulum-v1", seed=1, out_dir=run, **SMALL)
+        with pytest.raises(RunDirectoryExistsError):
+            MBPO.from_config("Pendulum-v1", config, seed=1, out_dir=run)
+        assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == files
+        # resuming the run is no fresh run: not refused
+        resumed = MBPO.load(run)
+        assert resumed.num_timesteps == 100 and len(resumed.history) == 1
+        # overwrite=True replaces it; the flag is no attribute SB3 would save
+        fresh = MBPO.from_config("Pendulum-v1", config, seed=1, out_dir=run, overwrite=True)
+        assert not (run / "agent.zip").exists() and not (run / "summary.json").exists()
+        assert json.loads((run / "progress.json").read_text()) == []
+        assert json.loads((run / "config.json").read_text()) == fresh.config.to_dict()
+        assert fresh.config.policy == "MlpPolicy" and fresh.seed == 1 and fresh.history == []
+        assert "overwrite" not in vars(fresh)
+        fresh.save(tmp_path / "a.zip")
+        with zipfile.ZipFile(tmp_path / "a.zip") as archive:
+            assert "overwrite" not in json.loads(archive.read("data").decode())
+
+
 class TestConfig:
     def test_python_and_cli_build_the_same_agent_for_a_preset(self, tmp_path: Path) -> None:
         # InvertedPendulum-v5's preset (paper config): Python and the CLI read it alike

@@ -106,8 +106,8 @@ class Algorithm:
         ``out_dir`` (``None``: no run directory)."""
         cls = self.agent_cls()
         if self.sb3:
-            agent = cls(config.policy, env_id, config=config, seed=seed,  # type: ignore[attr-defined]
-                        device=device, out_dir=out_dir)
+            agent = cls.from_config(env_id, config, seed=seed, device=device,  # type: ignore[attr-defined]
+                                    out_dir=out_dir)
         else:
             agent = cls(env_id, config, seed=seed, device=device, out_dir=out_dir)
         return require_agent(agent, f"{self.module}.{self.agent}")

@@ -40,10 +40,9 @@ def _cli_build(args: argparse.Namespace, config: MBPOConfig, out: pathlib.Path) 
         )
     if args.algo == "sac":
         config = config.replace(model_based=False)
-    agent = MBPO(
-        config.policy, args.env, config=config, seed=args.seed, device=args.device or "cpu",
-        out_dir=out,
-    )  # fmt: skip
+    agent = MBPO.from_config(
+        args.env, config, seed=args.seed, device=args.device or "cpu", out_dir=out
+    )
     return _sb3_logs(agent, out, args.verbose)
 
 

@@ -7,7 +7,6 @@ import math
 import numbers
 import os
 import time
-from collections.abc import Callable
 from typing import Any, ClassVar
 
 import numpy as np
@@ -26,20 +25,16 @@ from sb3_mbrl.mbpo.envs import gym_env_id, has_compute_reward, make_env_for, vec
 from sb3_mbrl.mbpo.epochs import EpochLogMixin
 from sb3_mbrl.mbpo.guard import NonFiniteGuardMixin
 from sb3_mbrl.mbpo.lenses import LensMixin
-from sb3_mbrl.mbpo.models import ModelMixin
+from sb3_mbrl.mbpo.models import ModelMixin, TerminationFn
 from sb3_mbrl.mbpo.obs_layout import ObsLayout
 from sb3_mbrl.mbpo.persistence import PersistenceMixin
 from sb3_mbrl.mbpo.resume import ResumeStateMixin
 from sb3_mbrl.mbpo.schedule import ScheduleMixin
-from torchrl_mbrl.models.branches import take_rows
 from torchrl_mbrl.runs.run_dir import RunDirMixin
 
 __all__ = ["MBPO"]
 
 _LOG = logging.getLogger("sb3_mbrl.mbpo")
-
-TerminationFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
-
 
 class MBPO(
     ModelMixin, ScheduleMixin, NonFiniteGuardMixin, LensMixin, EpochLogMixin,
@@ -119,7 +114,10 @@ class MBPO(
     directory holds ``config.json``, ``progress.csv``/``progress.json``,
     ``learning_curve.png``, ``summary.json`` and the checkpoint ``agent.zip`` (with the real
     replay buffer, the model pool and every generator's state), and
-    ``MBPO.load(run_dir).learn(n)`` continues the run (see :meth:`learn`). Random streams:
+    ``MBPO.load(run_dir).learn(n)`` continues the run (see :meth:`learn`). A directory that
+    already holds a run is refused
+    (:class:`~torchrl_mbrl.runs.guard.RunDirectoryExistsError`, nothing in it touched) unless
+    ``overwrite=True``; :meth:`from_config` builds an agent from a config alone. Random streams:
     SB3 seeds its own (``set_random_seed``, as SAC); MBPO's branch sampling, dynamics model,
     termination model, evaluation episodes and episode resets each get a seed of
     ``spawn_seeds(seed, ...)``.
@@ -159,6 +157,8 @@ class MBPO(
     :param device: As SAC; the dynamics model, the termination model and the pool live there
     :param config: The :class:`MBPOConfig` (default ``MBPOConfig.for_env(env_id)``)
     :param out_dir: Run directory to write (default: none)
+    :param overwrite: Replace a run already in ``out_dir`` (default False: refused). Not
+        saved with the agent
     :param termination_fn: ``(obs, action, next_obs) -> bool [...]`` in env units, batched
         torch, on the flat vector of :attr:`obs_keys`' vector entries; or a ``Task``.
         Default: the registered task of the env's id, else a learned termination model
@@ -231,6 +231,7 @@ class MBPO(
         *,
         config: MBPOConfig | None = None,
         out_dir: str | os.PathLike[str] | None = None,
+        overwrite: bool = False,
         termination_fn: TerminationFn | Any | None = None,
         dynamics_model_class: type | None = None,
         ensemble_kwargs: dict[str, Any] | None = None,
@@ -303,9 +304,40 @@ class MBPO(
         if self.env is not None and self._env_id is None:
             self._env_id = vec_env_id(self.env)
         name = "MBPO" if self.config.model_based else "SAC (MBPO's baseline)"
-        self._open_run_dir(out_dir, self.config.to_dict(), title=f"{name} {env_id} seed {seed}")
+        self._open_run_dir(
+            out_dir, self.config.to_dict(), title=f"{name} {env_id} seed {seed}",
+            overwrite=overwrite,
+        )  # fmt: skip
         if _init_setup_model:
             self._setup_model()
+
+    @classmethod
+    def from_config(
+        cls,
+        env: GymEnv | str,
+        config: MBPOConfig,
+        *,
+        seed: int | None = None,
+        device: th.device | str = "cpu",
+        out_dir: str | os.PathLike[str] | None = None,
+        overwrite: bool = False,
+    ) -> MBPO:
+        """
+        A fresh agent with every option from ``config`` (its ``policy`` included): what
+        ``mbrl train mbpo`` and a sweep trial build.
+
+        :param env: The environment (a gym env, a VecEnv, or an id)
+        :param config: The :class:`MBPOConfig`
+        :param seed: The root seed
+        :param device: The torch device (default CPU)
+        :param out_dir: Run directory to write (default: none)
+        :param overwrite: Replace a run already in ``out_dir`` (default False: refused)
+        :return: The agent
+        """
+        return cls(
+            config.policy, env, config=config, seed=seed, device=device, out_dir=out_dir,
+            overwrite=overwrite,
+        )  # fmt: skip
 
     # --- setup -----------------------------------------------------------------------------
     def _setup_model(self) -> None:
@@ -543,55 +575,3 @@ class MBPO(
     def _record(self, key: str, value: float) -> None:
         self.logger.record(f"model/{key}", value)
         self.model_stats[key] = float(value)
-
-    # --- model branches --------------------------------------------------------------------
-    @th.no_grad()
-    def generate_branches(self) -> dict[str, float]:
-        """
-        Roll the current policy through the model from real start states; fill the model pool.
-
-        All branches advance together, one batched policy call and one batched model call per
-        step, on torch tensors on ``device``. Terminated branches, and rows with a non-finite
-        prediction, are dropped from the following steps; non-finite rows are never stored.
-
-        :return: Rollout statistics (also logged under ``model/``)
-        """
-        pool = self.model_pool
-        length = self.rollout_length
-        n_real = self._num_real()
-        pool.resize(self._model_pool_capacity(length, n_real))
-        batch = self.effective_rollout_batch_size(n_real)
-        gen = self._rollout_generator
-        obs_all, *_ = self.real_transitions()
-        num_start = len(next(iter(obs_all.values()))) if isinstance(obs_all, dict) else len(obs_all)
-        start = th.randint(num_start, (batch,), generator=gen, device=self.device).cpu().numpy()
-        obs = self._to_torch(take_rows(obs_all, start))
-
-        self.policy.set_training_mode(False)
-        num_rows, reward_sum, num_done, num_uncertain, num_cut = 0, 0.0, 0, 0, 0
-        threshold = self.config.rollout_disagreement_threshold
-        accept = None if threshold is None else self._certain
-        for rows in self._branches(obs, length, gen, accept=accept):
-            step = rows.step
-            num_cut += rows.num_nonfinite + pool.add(
-                step.obs, step.action, step.next_obs, step.reward, step.done
-            )
-            num_uncertain += rows.num_rejected
-            num_rows += int(step.action.shape[0])
-            reward_sum += float(step.reward.sum())
-            num_done += int(step.done.sum())
-        stats = {
-            "rollout_length": float(length),
-            "rollout_batch_size": float(batch),
-            "branch_transitions": float(num_rows),
-            "mean_branch_reward": reward_sum / max(num_rows, 1),
-            "branch_termination_rate": num_done / max(num_rows, 1),
-            "model_pool_size": float(pool.size()),
-            "nonfinite_rows_cut": float(num_cut),
-            "epoch": float(self.epoch),
-        }
-        if self.config.rollout_disagreement_threshold is not None:
-            stats["disagreement_stops"] = float(num_uncertain)
-        for key, value in stats.items():
-            self._record(key, value)
-        return stats

@@ -10,22 +10,23 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.vec_env import VecNormalize
 
+from sb3_mbrl.mbpo.obs_layout import Obs
 from torchrl_mbrl.envs.tasks import Task, get_task
-from torchrl_mbrl.models.branches import BranchRows, obs_map, rollout_branches
+from torchrl_mbrl.models.branches import BranchRows, obs_map, rollout_branches, take_rows
 
-__all__ = ["ModelMixin"]
+__all__ = ["ModelMixin", "TerminationFn"]
 
 _LOG = logging.getLogger(__name__)
 
 TerminationFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
-Obs = th.Tensor | dict[str, th.Tensor]
 
 
 class ModelMixin:
     """
     What :class:`~sb3_mbrl.MBPO` builds around SAC: its dynamics model, its termination
     function (given, the registered task's, or learned) and the model branches of its policy
-    (:func:`torchrl_mbrl.models.branches.rollout_branches`).
+    (:func:`torchrl_mbrl.models.branches.rollout_branches`) that fill its model pool
+    (:meth:`generate_branches`).
     """
 
     def _resolve_termination(self) -> tuple[Any, TerminationFn, th.nn.Module | None]:
@@ -149,3 +150,55 @@ class ModelMixin:
         pred = self.dynamics_model.predict(state, action)
         disagreement = (pred.epistemic_var / pred.aleatoric_var.clamp_min(1e-12)).mean(dim=-1)
         return disagreement <= threshold
+
+    # --- model branches --------------------------------------------------------------------
+    @th.no_grad()
+    def generate_branches(self) -> dict[str, float]:
+        """
+        Roll the current policy through the model from real start states; fill the model pool.
+
+        All branches advance together, one batched policy call and one batched model call per
+        step, on torch tensors on ``device``. Terminated branches, and rows with a non-finite
+        prediction, are dropped from the following steps; non-finite rows are never stored.
+
+        :return: Rollout statistics (also logged under ``model/``)
+        """
+        pool = self.model_pool
+        length = self.rollout_length
+        n_real = self._num_real()
+        pool.resize(self._model_pool_capacity(length, n_real))
+        batch = self.effective_rollout_batch_size(n_real)
+        gen = self._rollout_generator
+        obs_all, *_ = self.real_transitions()
+        num_start = len(next(iter(obs_all.values()))) if isinstance(obs_all, dict) else len(obs_all)
+        start = th.randint(num_start, (batch,), generator=gen, device=self.device).cpu().numpy()
+        obs = self._to_torch(take_rows(obs_all, start))
+
+        self.policy.set_training_mode(False)
+        num_rows, reward_sum, num_done, num_uncertain, num_cut = 0, 0.0, 0, 0, 0
+        threshold = self.config.rollout_disagreement_threshold
+        accept = None if threshold is None else self._certain
+        for rows in self._branches(obs, length, gen, accept=accept):
+            step = rows.step
+            num_cut += rows.num_nonfinite + pool.add(
+                step.obs, step.action, step.next_obs, step.reward, step.done
+            )
+            num_uncertain += rows.num_rejected
+            num_rows += int(step.action.shape[0])
+            reward_sum += float(step.reward.sum())
+            num_done += int(step.done.sum())
+        stats = {
+            "rollout_length": float(length),
+            "rollout_batch_size": float(batch),
+            "branch_transitions": float(num_rows),
+            "mean_branch_reward": reward_sum / max(num_rows, 1),
+            "branch_termination_rate": num_done / max(num_rows, 1),
+            "model_pool_size": float(pool.size()),
+            "nonfinite_rows_cut": float(num_cut),
+            "epoch": float(self.epoch),
+        }
+        if self.config.rollout_disagreement_threshold is not None:
+            stats["disagreement_stops"] = float(num_uncertain)
+        for key, value in stats.items():
+            self._record(key, value)
+        return stats

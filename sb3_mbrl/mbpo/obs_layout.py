@@ -11,7 +11,7 @@ from stable_baselines3.common.preprocessing import is_image_space
 
 from torchrl_mbrl.envs.wrappers import GOAL_KEYS
 
-__all__ = ["REFUSED", "ObsLayout", "is_vector"]
+__all__ = ["REFUSED", "Obs", "ObsLayout", "is_vector"]
 
 Obs = th.Tensor | dict[str, th.Tensor]
 

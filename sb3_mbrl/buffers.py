@@ -16,11 +16,9 @@ from stable_baselines3.common.type_aliases import DictReplayBufferSamples, Repla
 from stable_baselines3.common.vec_env import VecNormalize
 
 from torchrl_mbrl.data.pool import ModelPool, real_batch_size
-from torchrl_mbrl.models.branches import obs_map
+from torchrl_mbrl.models.branches import Obs, obs_map
 
 __all__ = ["MixedReplayBuffer", "ModelPool", "num_real", "real_indices", "real_transitions"]
-
-Obs = th.Tensor | dict[str, th.Tensor]
 
 
 def num_real(rb: ReplayBuffer | None) -> int:

@@ -124,6 +124,15 @@ class EpochLogMixin:
             self._last_original_obs = self._vec_normalize_env.get_original_obs()
         self._fresh_episode, self._episode_ended = True, False
 
+    def _save_checkpoint(self, path: Any) -> Any:
+        # the run directory's checkpoint (RunDirMixin.write_checkpoint): the agent with its
+        # resume state, holding the time spent so far
+        if self._session_start is not None:
+            self._time_spent = self._elapsed()
+            self._session_start = (time.perf_counter(), time.process_time())
+        self.save(path, resume_state=True)
+        return path
+
     def _elapsed(self) -> tuple[float, float]:
         wall, cpu = self._time_spent
         if self._session_start is not None:

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import torch as th
 
-from sb3_mbrl.buffers import num_real, real_indices
+from sb3_mbrl.buffers import real_indices
 from torchrl_mbrl._common.nonfinite import NonFiniteError
 from torchrl_mbrl.diagnostics.lenses import LENS_KEYS, DecisionEvidence, lens_row
 from torchrl_mbrl.diagnostics.probes import (
@@ -32,8 +32,14 @@ class LensMixin:
     """
     The model diagnostics of :class:`~sb3_mbrl.MBPO`: the three lenses of each refit
     (:meth:`lens_metrics`), the one-step calibration on the transitions collected since the
-    last fit and the fit report, logged under ``model/`` and the lens keys.
+    last fit and the fit report, logged under the lens keys and ``model/`` (every ``model/``
+    value, the branches' and timings' too, goes through ``_record`` into :attr:`model_stats`).
     """
+
+    def _record(self, key: str, value: float) -> None:
+        # a model/* value: logged, and kept after the logger dumps (the history rows copy it)
+        self.logger.record(f"model/{key}", value)
+        self.model_stats[key] = float(value)
 
     @th.no_grad()
     def _log_fresh_calibration(self, env_steps: int) -> None:
@@ -146,7 +152,7 @@ class LensMixin:
         :return: The lens keys measured (empty without data)
         """
         steps = int(env_steps) // max(self.n_envs, 1)
-        if steps < 1 or self.replay_buffer is None or num_real(self.replay_buffer) < 1:
+        if steps < 1 or self.replay_buffer is None or self._num_real() < 1:
             return {}
         model, layout, gen = self.dynamics_model, self._layout, self._lens_generator
         if not isinstance(model, LensModel):

@@ -25,11 +25,13 @@ from sb3_mbrl.mbpo.envs import gym_env_id, has_compute_reward, make_env_for, vec
 from sb3_mbrl.mbpo.epochs import EpochLogMixin
 from sb3_mbrl.mbpo.guard import NonFiniteGuardMixin
 from sb3_mbrl.mbpo.lenses import LensMixin
-from sb3_mbrl.mbpo.models import ModelMixin, TerminationFn
+from sb3_mbrl.mbpo.models import ModelMixin
 from sb3_mbrl.mbpo.obs_layout import ObsLayout
 from sb3_mbrl.mbpo.persistence import PersistenceMixin
 from sb3_mbrl.mbpo.resume import ResumeStateMixin
 from sb3_mbrl.mbpo.schedule import ScheduleMixin
+from torchrl_mbrl.envs.tasks import Task
+from torchrl_mbrl.models.branches import Termination
 from torchrl_mbrl.runs.run_dir import RunDirMixin
 
 __all__ = ["MBPO"]
@@ -232,7 +234,7 @@ class MBPO(
         config: MBPOConfig | None = None,
         out_dir: str | os.PathLike[str] | None = None,
         overwrite: bool = False,
-        termination_fn: TerminationFn | Any | None = None,
+        termination_fn: Termination | Task | None = None,
         dynamics_model_class: type | None = None,
         ensemble_kwargs: dict[str, Any] | None = None,
         **overrides: Any,
@@ -571,7 +573,3 @@ class MBPO(
                 if math.isfinite(value):
                     self._record(f"termination_holdout_{key}", value)
         return report
-
-    def _record(self, key: str, value: float) -> None:
-        self.logger.record(f"model/{key}", value)
-        self.model_stats[key] = float(value)

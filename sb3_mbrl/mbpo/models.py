@@ -3,22 +3,27 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
 import torch as th
 from stable_baselines3.common.vec_env import VecNormalize
 
-from sb3_mbrl.mbpo.obs_layout import Obs
 from torchrl_mbrl.envs.tasks import Task, get_task
-from torchrl_mbrl.models.branches import BranchRows, obs_map, rollout_branches, take_rows
+from torchrl_mbrl.models.branches import (
+    BranchRows,
+    Obs,
+    Termination,
+    obs_map,
+    rollout_branches,
+    take_rows,
+)
 
-__all__ = ["ModelMixin", "TerminationFn"]
+__all__ = ["ModelMixin"]
 
 _LOG = logging.getLogger(__name__)
 
-TerminationFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
 
 
 class ModelMixin:
@@ -29,7 +34,7 @@ class ModelMixin:
     (:meth:`generate_branches`).
     """
 
-    def _resolve_termination(self) -> tuple[Any, TerminationFn, th.nn.Module | None]:
+    def _resolve_termination(self) -> tuple[Any, Termination, th.nn.Module | None]:
         fn = self.termination_fn
         full_dim = self._layout.dim(self._layout.vector_keys)
         task = None

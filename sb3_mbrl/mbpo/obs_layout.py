@@ -10,10 +10,9 @@ from gymnasium import spaces
 from stable_baselines3.common.preprocessing import is_image_space
 
 from torchrl_mbrl.envs.wrappers import GOAL_KEYS
+from torchrl_mbrl.models.branches import Obs
 
-__all__ = ["REFUSED", "Obs", "ObsLayout", "is_vector"]
-
-Obs = th.Tensor | dict[str, th.Tensor]
+__all__ = ["REFUSED", "ObsLayout", "is_vector"]
 
 REFUSED = (
     "MBPO's dynamics model needs a flat numeric state: Box (non-image) and MultiBinary "

@@ -15,7 +15,6 @@ import json
 import os
 import pathlib
 import pickle
-import time
 import zipfile
 import zlib
 from collections.abc import Iterable, Mapping
@@ -206,23 +205,31 @@ def read_zip_dynamics(path: pathlib.Path) -> dict[str, Any]:
                         state[key] = th.load(
                             io.BytesIO(f.read()), map_location="cpu", weights_only=True
                         )
-            if "state_dict" in state and "pytorch_variables.pth" in names:
-                # the integer state (elite indices) is kept out of get_parameters() and saved
-                # among SB3's torch variables as "dynamics_model.<key>"
+            if "state_dict" in state and "pytorch_variables.pth" in names:  # elite indices
                 with archive.open("pytorch_variables.pth") as f:
                     variables = th.load(
                         io.BytesIO(f.read()), map_location="cpu", weights_only=True
                     )
-                prefix = "dynamics_model."
-                state["state_dict"].update(
-                    {k[len(prefix):]: v for k, v in variables.items() if k.startswith(prefix)}
-                )
+                state["state_dict"].update(_dynamics_int_state(variables))
     except pickle.UnpicklingError as err:
         raise CheckpointError(
             f"{str(path)!r} holds objects that safe loading refuses (it may run code) in its "
             f"dynamics-model entries ({err})"
         ) from err
     return state
+
+
+def _dynamics_int_state(variables: Mapping[str, Any] | None) -> dict[str, Any]:
+    # the dynamics model's integer state (elite indices) is kept out of get_parameters() and
+    # saved among SB3's torch variables as "dynamics_model.<key>"
+    prefix = "dynamics_model."
+    return {k[len(prefix):]: v for k, v in (variables or {}).items() if k.startswith(prefix)}
+
+
+def _trainer_optimizer(model: Any) -> th.optim.Optimizer | None:
+    # the optimiser of a dynamics model's trainer (DynamicsModel.trainer.optimizer), if any
+    optimizer = getattr(getattr(model, "trainer", None), "optimizer", None)
+    return optimizer if isinstance(optimizer, th.optim.Optimizer) else None
 
 
 def zip_plain_data(path: pathlib.Path) -> dict[str, Any]:
@@ -265,10 +272,12 @@ class PersistenceMixin:
 
     @staticmethod
     def _pool_path(path: Any) -> pathlib.Path | None:
-        if isinstance(path, (str, os.PathLike)):
-            p = pathlib.Path(path)
-            return p.with_name(p.name + ".model_pool.pt")
-        return None
+        # beside a replay buffer saved to `path` (SB3 appends .pkl): <path>.pkl.model_pool.pt;
+        # none for a file object
+        if not isinstance(path, (str, os.PathLike)):
+            return None
+        p = pathlib.Path(str(path) if str(path).endswith(".pkl") else str(path) + ".pkl")
+        return p.with_name(p.name + ".model_pool.pt")
 
     def save_replay_buffer(self, path: Any) -> None:
         """
@@ -278,26 +287,15 @@ class PersistenceMixin:
         super().save_replay_buffer(path)
         pool_path = self._pool_path(path)
         if pool_path is not None:
-            suffix = "" if str(path).endswith(".pkl") else ".pkl"
-            self.save_model_pool(self._pool_path(str(path) + suffix) or pool_path)
+            self.save_model_pool(pool_path)
 
     def load_replay_buffer(self, path: Any, truncate_last_traj: bool = True) -> None:
         """Load a replay buffer saved by :meth:`save_replay_buffer` (and its model pool, when
         ``<path>.model_pool.pt`` exists). The pickle part is trusted as SB3's is."""
         super().load_replay_buffer(path, truncate_last_traj)
-        if isinstance(path, (str, os.PathLike)):
-            suffix = "" if str(path).endswith(".pkl") else ".pkl"
-            pool_path = self._pool_path(str(path) + suffix)
-            if pool_path is not None and pool_path.is_file():
-                self.load_model_pool(pool_path)
-
-    # --- resume: what a run continued from a checkpoint needs to be the same run --------------
-    def _save_checkpoint(self, path: pathlib.Path) -> pathlib.Path:
-        if self._session_start is not None:  # the checkpoint holds the time spent so far
-            self._time_spent = self._elapsed()
-            self._session_start = (time.perf_counter(), time.process_time())
-        self.save(path, resume_state=True)
-        return path
+        pool_path = self._pool_path(path)
+        if pool_path is not None and pool_path.is_file():
+            self.load_model_pool(pool_path)
 
     # --- save / load -----------------------------------------------------------------------
     def _dynamics_optimizer_name(self) -> str | None:
@@ -385,11 +383,7 @@ class PersistenceMixin:
             _, params, variables = load_from_zip_file(
                 load_path_or_dict, device=device, load_data=False
             )
-            # the zip's integer model state (elite indices), saved as torch variables
-            prefix = "dynamics_model."
-            saved_ints = {
-                k[len(prefix):]: v for k, v in (variables or {}).items() if k.startswith(prefix)
-            }
+            saved_ints = _dynamics_int_state(variables)
         if exact_match and "dynamics_model" not in params:
             raise NotAnMBPOFileError(
                 "these parameters have no 'dynamics_model': they were probably saved by plain "
@@ -566,8 +560,8 @@ class PersistenceMixin:
             "config": self._dynamics_config(),
             "state_dict": self.dynamics_model.state_dict(),
         }
-        optimizer = getattr(getattr(self.dynamics_model, "trainer", None), "optimizer", None)
-        if isinstance(optimizer, th.optim.Optimizer):
+        optimizer = _trainer_optimizer(self.dynamics_model)
+        if optimizer is not None:
             state["optimizer"] = optimizer.state_dict()
         return save_checkpoint(state, path, kind="mbpo_dynamics")
 
@@ -646,7 +640,7 @@ class PersistenceMixin:
                 f"{str(path)!r}: its dynamics-model config or weights do not fit together "
                 f"({type(err).__name__}: {err})"
             ) from err
-        optimizer = getattr(getattr(model, "trainer", None), "optimizer", None)
-        if state.get("optimizer") is not None and isinstance(optimizer, th.optim.Optimizer):
+        optimizer = _trainer_optimizer(model)
+        if state.get("optimizer") is not None and optimizer is not None:
             optimizer.load_state_dict(state["optimizer"])
         return model

@@ -32,6 +32,8 @@ SMALL = dict(
     learning_starts=100, batch_size=32, net_arch=(8,), eval_episodes=1,
 )  # fmt: skip
 
+SMALL_CONFIG = {**SMALL, "rollout_schedule": (1,)}  # MBPOConfig fields (the schedule a tuple)
+
 KILL_AT = """
 import os, signal, sys
 from sb3_mbrl.mbpo import MBPO, cli_main
@@ -112,7 +114,7 @@ class TestRunDirectoryGuard:
         from torchrl_mbrl.runs.guard import RunDirectoryExistsError
 
         run = tmp_path / "run"
-        config = MBPOConfig().replace(**{**SMALL, "rollout_schedule": (1,)})
+        config = MBPOConfig().replace(**SMALL_CONFIG)
         MBPO("MlpPolicy", "Pendulum-v1", seed=0, out_dir=run, **SMALL).learn(100)
         files = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
         assert "agent.zip" in files and "progress.json" in files
@@ -134,6 +136,17 @@ class TestRunDirectoryGuard:
         fresh.save(tmp_path / "a.zip")
         with zipfile.ZipFile(tmp_path / "a.zip") as archive:
             assert "overwrite" not in json.loads(archive.read("data").decode())
+
+
+    def test_the_registry_builds_through_from_config(self) -> None:
+        from torchrl_mbrl import registry
+
+        for name, model_based in (("mbpo", True), ("sac", False)):
+            algo = registry.get(name)
+            config = algo.make_config("Pendulum-v1", SMALL_CONFIG)
+            agent = algo.build("Pendulum-v1", config, seed=3)
+            assert isinstance(agent, MBPO) and agent.config == config and agent.seed == 3
+            assert agent.config.model_based is model_based and agent.out_dir is None
 
 
 class TestConfig:

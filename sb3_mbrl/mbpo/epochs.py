@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pathlib
 import time
 from typing import Any, TypeVar
 
@@ -124,7 +125,7 @@ class EpochLogMixin:
             self._last_original_obs = self._vec_normalize_env.get_original_obs()
         self._fresh_episode, self._episode_ended = True, False
 
-    def _save_checkpoint(self, path: Any) -> Any:
+    def _save_checkpoint(self, path: pathlib.Path) -> pathlib.Path:
         # the run directory's checkpoint (RunDirMixin.write_checkpoint): the agent with its
         # resume state, holding the time spent so far
         if self._session_start is not None:

@@ -32,6 +32,8 @@ SMALL = dict(
     learning_starts=100, batch_size=32, net_arch=(8,), eval_episodes=1,
 )  # fmt: skip
 
+SMALL_CONFIG = {**SMALL, "rollout_schedule": (1,)}  # MBPOConfig fields (the schedule a tuple)
+
 KILL_AT = """
 import os, signal, sys
 from sb3_mbrl.mbpo import MBPO, cli_main
@@ -103,6 +105,48 @@ class TestKillAndResume:
         resumed.learn(100)
         assert [r["epoch"] for r in _rows(run)] == [0, 1] and resumed.num_timesteps == 200
         assert resumed.replay_buffer.size() == 200
+
+
+class TestRunDirectoryGuard:
+    def test_a_fresh_agent_never_silently_replaces_a_run(self, tmp_path: Path) -> None:
+        import zipfile
+
+        from torchrl_mbrl.runs.guard import RunDirectoryExistsError
+
+        run = tmp_path / "run"
+        config = MBPOConfig().replace(**SMALL_CONFIG)
+        MBPO("MlpPolicy", "Pendulum-v1", seed=0, out_dir=run, **SMALL).learn(100)
+        files = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+        assert "agent.zip" in files and "progress.json" in files
+        with pytest.raises(RunDirectoryExistsError, match="overwrite=True"):
+            MBPO("MlpPolicy", "Pendulum-v1", seed=1, out_dir=run, **SMALL)
+        with pytest.raises(RunDirectoryExistsError):
+            MBPO.from_config("Pendulum-v1", config, seed=1, out_dir=run)
+        assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == files
+        # resuming the run is no fresh run: not refused
+        resumed = MBPO.load(run)
+        assert resumed.num_timesteps == 100 and len(resumed.history) == 1
+        # overwrite=True replaces it; the flag is no attribute SB3 would save
+        fresh = MBPO.from_config("Pendulum-v1", config, seed=1, out_dir=run, overwrite=True)
+        assert not (run / "agent.zip").exists() and not (run / "summary.json").exists()
+        assert json.loads((run / "progress.json").read_text()) == []
+        assert json.loads((run / "config.json").read_text()) == fresh.config.to_dict()
+        assert fresh.config.policy == "MlpPolicy" and fresh.seed == 1 and fresh.history == []
+        assert "overwrite" not in vars(fresh)
+        fresh.save(tmp_path / "a.zip")
+        with zipfile.ZipFile(tmp_path / "a.zip") as archive:
+            assert "overwrite" not in json.loads(archive.read("data").decode())
+
+
+    def test_the_registry_builds_through_from_config(self) -> None:
+        from torchrl_mbrl import registry
+
+        for name, model_based in (("mbpo", True), ("sac", False)):
+            algo = registry.get(name)
+            config = algo.make_config("Pendulum-v1", SMALL_CONFIG)
+            agent = algo.build("Pendulum-v1", config, seed=3)
+            assert isinstance(agent, MBPO) and agent.config == config and agent.seed == 3
+            assert agent.config.model_based is model_based and agent.out_dir is None
 
 
 class TestConfig:
@@ -183,6 +227,7 @@ def test_sb3_mbrl_imports_only_the_ground_floor() -> None:
         "torchrl_mbrl.models.config", "torchrl_mbrl.models.dynamics",
         "torchrl_mbrl.models.termination", "torchrl_mbrl.envs.tasks",
         "torchrl_mbrl.envs.wrappers", "torchrl_mbrl.diagnostics.lenses",
+        "torchrl_mbrl.diagnostics.probes", "torchrl_mbrl._common.plain",
         "torchrl_mbrl.data.pool", "torchrl_mbrl.models.branches",
     }  # fmt: skip
     root = Path(__file__).resolve().parents[1] / "sb3_mbrl"

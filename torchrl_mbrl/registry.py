@@ -101,15 +101,15 @@ class Algorithm:
         seed: int | None,
         device: str = "cpu",
         out_dir: str | os.PathLike[str] | None = None,
+        overwrite: bool = False,
     ) -> Agent:
         """A fresh agent for ``env_id`` with ``config``, writing its run directory to
-        ``out_dir`` (``None``: no run directory)."""
-        cls = self.agent_cls()
-        if self.sb3:
-            agent = cls(config.policy, env_id, config=config, seed=seed,  # type: ignore[attr-defined]
-                        device=device, out_dir=out_dir)
-        else:  # the agent's one constructor from a config (Agent.from_config)
-            agent = cls.from_config(env_id, config, seed=seed, device=device, out_dir=out_dir)
+        ``out_dir`` (``None``: no run directory); ``overwrite`` replaces a run already there
+        (:func:`~torchrl_mbrl.runs.guard.claim_run_dir`)."""
+        # the agent's one constructor from a config (Agent.from_config)
+        agent = self.agent_cls().from_config(
+            env_id, config, seed=seed, device=device, out_dir=out_dir, overwrite=overwrite
+        )
         return require_agent(agent, f"{self.module}.{self.agent}")
 
     def resume(

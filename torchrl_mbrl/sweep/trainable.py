@@ -72,10 +72,6 @@ def train_trial(config: Mapping[str, Any]) -> None:
     device = str(opts.get("device") or "cpu")
     run_dir = Path(opts["runs_dir"]) / spec.trial_id
     run_dir.mkdir(parents=True, exist_ok=True)
-    # which checkout the worker imported (a cluster or a stale install would show here)
-    info = {**spec.to_dict(), "code": str(Path(torchrl_mbrl.__file__).parent),
-            "torch_threads": threads, "device": device}
-    (run_dir / TRIAL_FILE).write_text(json.dumps(info, indent=2))
     algo = registry.get(spec.algo)
     checkpoint_name = algo.checkpoint_name()
 
@@ -87,8 +83,15 @@ def train_trial(config: Mapping[str, Any]) -> None:
         agent = algo.resume(run_dir, device=device, **TRIAL_SETTINGS)
         restored_at = int(agent.budget_done)
     else:
+        # no checkpoint: a first attempt, or one that died before its first checkpoint, whose
+        # partial files hold nothing to resume (the sweep itself refuses a rerun into its
+        # folder unless it is resumed)
         agent = algo.build(spec.env, spec.config(), seed=spec.seed, device=device,
-                           out_dir=run_dir)
+                           out_dir=run_dir, overwrite=True)
+    # which checkout the worker imported (a cluster or a stale install would show here)
+    info = {**spec.to_dict(), "code": str(Path(torchrl_mbrl.__file__).parent),
+            "torch_threads": threads, "device": device}
+    (run_dir / TRIAL_FILE).write_text(json.dumps(info, indent=2))
     total = int(getattr(agent.config, algo.budget_field))
     unit = algo.learn_unit(agent)
     fail_marker = opts.get("fail_once")

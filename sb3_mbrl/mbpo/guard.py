@@ -6,6 +6,7 @@ import warnings
 from typing import Any
 
 import numpy as np
+import torch as th
 from stable_baselines3.common.buffers import ReplayBuffer
 
 from torchrl_mbrl._common.nonfinite import check_transition, is_finite
@@ -108,7 +109,20 @@ class NonFiniteGuardMixin:
         n_envs: int = 1,
     ) -> tuple[np.ndarray, np.ndarray]:
         """SB3's exploration action; under ``on_nonfinite="drop"`` a non-finite one is replaced."""
-        action, buffer_action = super()._sample_action(learning_starts, action_noise, n_envs)
+        if self.config.on_nonfinite != "drop" or is_finite(self._last_obs):
+            action, buffer_action = super()._sample_action(learning_starts, action_noise, n_envs)
+        else:
+            # The policy acts from a dropped non-finite observation (its draws stay in the
+            # stream); torch's argument validation, on by default, would raise on the NaN
+            # Normal before the action could be replaced below.
+            validate = th.distributions.Distribution._validate_args
+            th.distributions.Distribution.set_default_validate_args(False)
+            try:
+                action, buffer_action = super()._sample_action(
+                    learning_starts, action_noise, n_envs
+                )
+            finally:
+                th.distributions.Distribution.set_default_validate_args(validate)
         if self.config.on_nonfinite == "drop":
             # After a dropped non-finite observation the policy's action is NaN too; the env
             # gets a uniform random action instead (as before learning_starts), counted.

@@ -8,7 +8,7 @@ environments, where the goal slices sit in the flat observation that
 :func:`~torchrl_mbrl.envs.make_env` returns.
 
 Every registered reward/termination reproduces the environment's own on real transitions;
-``tests/test_tasks_mujoco.py`` and ``tests/test_tasks_robotics.py`` check this
+``tests/envs/test_tasks_mujoco.py`` and ``tests/envs/test_tasks_robotics.py`` check this
 for each id.
 """
 

@@ -20,7 +20,7 @@ from torchrl_mbrl.runs.guard import (
     next_free_run_dir,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 # a PETS run of a few seconds: one random and one planned 10-step episode, a tiny model
 TINY = ["--env", "Pendulum-v1", "--episodes", "1", "--max-episode-steps", "10", "--horizon",
         "3", "--iters", "1", "--candidates", "8", "--top-candidates", "2", "--particles", "2",

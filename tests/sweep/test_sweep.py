@@ -220,7 +220,7 @@ def local_ray():
     niceness = os.environ.get("RAY_worker_niceness")
     os.environ["RAY_worker_niceness"] = "0"
     ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False,
-             runtime_env={"env_vars": {"PYTHONPATH": str(Path(__file__).resolve().parents[1])}})
+             runtime_env={"env_vars": {"PYTHONPATH": str(Path(__file__).resolve().parents[2])}})
     yield ray
     ray.shutdown()
     if niceness is None:
@@ -281,7 +281,7 @@ def test_benchmark_scripts_build_their_trials():
     import argparse
     import runpy
 
-    root = Path(__file__).resolve().parents[1] / "examples" / "benchmarks"
+    root = Path(__file__).resolve().parents[2] / "examples" / "benchmarks"
     ns = runpy.run_path(str(root / "mbpo_inverted_pendulum.py"))
     trials = ns["_COMMON"]["variant_trials"]("InvertedPendulum-v5", 3000, [0, 1], ns["VARIANTS"],
                                              threshold=950)
@@ -310,7 +310,7 @@ def test_fetch_reach_example_builds_its_sweep():
     # examples/mbpo_fetch_reach.py is a front-end over the sweep: parse, build, no run
     import runpy
 
-    root = Path(__file__).resolve().parents[1] / "examples"
+    root = Path(__file__).resolve().parents[2] / "examples"
     ns = runpy.run_path(str(root / "mbpo_fetch_reach.py"))
     args, suite = ns["suite"](["--seeds", "0", "1", "--steps", "3000", "--eval-episodes", "4",
                                "--out", "unused", "--address", "auto"])

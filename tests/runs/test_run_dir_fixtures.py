@@ -17,7 +17,7 @@ import pytest
 
 from torchrl_mbrl.cli import main
 
-FIXTURES = Path(__file__).parent / "fixtures" / "run_dirs"
+FIXTURES = Path(__file__).parents[1] / "fixtures" / "run_dirs"
 
 # algorithm -> (budget flag, budget in the fixture's config, checkpoint file)
 CASES = {

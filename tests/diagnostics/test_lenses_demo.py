@@ -9,7 +9,7 @@ from types import ModuleType
 
 import pytest
 
-EXAMPLE_PATH = Path(__file__).resolve().parents[1] / "examples" / "lenses_demo.py"
+EXAMPLE_PATH = Path(__file__).resolve().parents[2] / "examples" / "lenses_demo.py"
 
 
 @pytest.fixture(scope="module")

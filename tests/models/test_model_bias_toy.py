@@ -11,7 +11,7 @@ from types import ModuleType
 import numpy as np
 import pytest
 
-EXAMPLE_PATH = Path(__file__).resolve().parents[1] / "examples" / "model_bias_toy.py"
+EXAMPLE_PATH = Path(__file__).resolve().parents[2] / "examples" / "model_bias_toy.py"
 
 # Printed by the reference text (MBPO section, "Worked example: fixed-controller branch
 # evaluation under model bias"), steps 1..12, 4 decimals.

@@ -336,7 +336,7 @@ _SCRIPT = textwrap.dedent(
 
 
 def test_same_seed_bit_identical_across_processes(tmp_path) -> None:
-    root = str(Path(__file__).resolve().parents[1])
+    root = str(Path(__file__).resolve().parents[2])
     script = _SCRIPT.format(root=root, tests=str(Path(__file__).parent))
     runs = [
         subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,

@@ -39,7 +39,7 @@ class TestAtomicWrite:
         script = textwrap.dedent(
             f"""
             import errno, resource, signal, sys, torch
-            sys.path.insert(0, {str(Path(__file__).resolve().parents[1])!r})
+            sys.path.insert(0, {str(Path(__file__).resolve().parents[2])!r})
             from torchrl_mbrl._common.serialization import save_checkpoint
             path = {str(tmp_path / "ck.pt")!r}
             save_checkpoint({{"w": torch.zeros(10)}}, path, kind="pets")

@@ -283,7 +283,7 @@ def uninterrupted(tmp_path_factory) -> Path:
 )
 def test_sigkill_then_resume_is_the_uninterrupted_run(tmp_path, uninterrupted, mode, kill_at):
     run = tmp_path / "run"
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
     proc = subprocess.run(
         [sys.executable, "-c", _KILLED_RUN, mode, str(kill_at), *KILL_FLAGS, "--out", str(run)],
         env=env, capture_output=True, text=True, timeout=300,

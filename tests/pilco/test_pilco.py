@@ -234,7 +234,7 @@ def _cli_in_process(argv: list[str]) -> int:
 
 class TestPILCOResume:
     def test_sigkill_mid_trial_then_resume_is_the_uninterrupted_run(self, tmp_path) -> None:
-        root = Path(__file__).resolve().parents[1]
+        root = Path(__file__).resolve().parents[2]
         run = tmp_path / "killed"
         env = {**os.environ, "PYTHONPATH": str(root)}
         proc = subprocess.Popen(

@@ -230,7 +230,7 @@ def test_sb3_mbrl_imports_only_the_ground_floor() -> None:
         "torchrl_mbrl.diagnostics.probes", "torchrl_mbrl._common.plain",
         "torchrl_mbrl.data.pool", "torchrl_mbrl.models.branches",
     }  # fmt: skip
-    root = Path(__file__).resolve().parents[1] / "sb3_mbrl"
+    root = Path(__file__).resolve().parents[2] / "sb3_mbrl"
     found = set()
     for path in root.rglob("*.py"):
         tree = ast.parse(path.read_text())

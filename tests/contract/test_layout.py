@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PACKAGES = ("torchrl_mbrl", "sb3_mbrl")
 MAX_LINES = 700
 MAX_MBPO_LINES = 600

@@ -25,8 +25,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("torchrl_mbrl", "sb3_mbrl")
-# private helpers with an __all__ of their own, documented through the names they serve
-UNDOCUMENTED_MODULES = {"torchrl_mbrl._common.lazy"}
+# private helpers with an __all__ of their own, documented through the names they serve, and
+# old module paths kept as aliases (their names are documented where they are defined)
+UNDOCUMENTED_MODULES = {"torchrl_mbrl._common.lazy", "torchrl_mbrl.value"}
 
 PAGES = {
     "landing": ("", "torchrl_mbrl / sb3_mbrl"),
@@ -120,8 +121,8 @@ def check_site(site: Path, chromium: str, chromedriver: str) -> list[Path]:
             body = driver.find_element(By.TAG_NAME, "article").text
             assert len(body) > 200, f"{name} page {path!r} rendered almost nothing: {body!r}"
             if name == "api":
-                entries = driver.find_elements(By.CSS_SELECTOR, "[id='sb3_mbrl.mbpo.MBPO']")
-                assert entries, "API page has no rendered entry for sb3_mbrl.mbpo.MBPO"
+                entries = driver.find_elements(By.CSS_SELECTOR, "[id='sb3_mbrl.mbpo.mbpo.MBPO']")
+                assert entries, "API page has no rendered entry for sb3_mbrl.mbpo.mbpo.MBPO"
             if name == "results":
                 imgs = driver.find_elements(By.CSS_SELECTOR, "article img")
                 assert imgs, "results page shows no learning-curve image"

@@ -93,3 +93,57 @@ def test_torchrl_mbrl_imports_sb3_mbrl_only_in_the_registry() -> None:
             offenders += [f"{path.relative_to(root)}:{node.lineno}" for n in names
                           if n == "sb3_mbrl" or n.startswith("sb3_mbrl.")]
     assert not offenders, f"torchrl_mbrl modules that import sb3_mbrl: {offenders}"
+
+
+#: old module path -> where its names live now (each old path is a thin re-exporting alias;
+#: the first module named exports nothing the alias lacks)
+MOVED = {
+    "torchrl_mbrl.config": "torchrl_mbrl._common.config",
+    "torchrl_mbrl.io": "torchrl_mbrl._common.serialization",
+    "torchrl_mbrl.checks": "torchrl_mbrl._common.nonfinite",
+    "torchrl_mbrl._lazy": "torchrl_mbrl._common.lazy",
+    "torchrl_mbrl.experiment": "torchrl_mbrl.runs.run_dir",
+    "torchrl_mbrl.lenses": "torchrl_mbrl.diagnostics.lenses",
+    "torchrl_mbrl.lens_report": "torchrl_mbrl.diagnostics.report",
+    "torchrl_mbrl.value": "torchrl_mbrl.pets.terminal_value torchrl_mbrl.pets.config",
+    "sb3_mbrl.value": "sb3_mbrl.critic_value",
+}
+
+#: names users imported from the old paths (the docs' reference and examples of earlier
+#: releases), each of which must still import from there
+OLD_NAMES = {
+    "torchrl_mbrl.config": ["Config", "option", "spawn_seeds"],
+    "torchrl_mbrl.io": ["CheckpointError", "atomic_write", "load_checkpoint", "save_checkpoint",
+                        "checkpoint_kind"],
+    "torchrl_mbrl.checks": ["NonFiniteError", "check_transition", "is_finite"],
+    "torchrl_mbrl.experiment": ["RunDirMixin", "RunLogger", "default_run_dir", "train_cli"],
+    "torchrl_mbrl.lenses": ["LENS_KEYS", "OPEN_LOOP_HORIZONS", "decision_metrics",
+                            "model_lens_metrics", "model_spread", "off_support_fraction"],
+    "torchrl_mbrl.lens_report": ["report_run", "load_rows", "main"],
+    "torchrl_mbrl.value": ["ValueConfig", "ValueLearner", "SACValueLearner", "TDValueLearner",
+                           "make_value_learner"],
+    "sb3_mbrl.value": ["SACStateValue"],
+    "torchrl_mbrl.pets": ["PETS", "PETSConfig", "SEED_STREAMS", "DEFAULT_ENV", "cli_main"],
+    "torchrl_mbrl.pilco.trainer": ["PILCO", "PILCOConfig", "SEED_STREAMS", "cli_main"],
+    "sb3_mbrl.mbpo": ["MBPO", "MBPOConfig", "SACOptions", "cli_main"],
+    "sb3_mbrl.buffers": ["MixedReplayBuffer", "ModelPool"],
+    "torchrl_mbrl.planners.pets_planner": ["PETSPlanner", "PlanEvaluation", "ON_NONFINITE",
+                                           "PROPAGATIONS"],
+}
+
+
+@pytest.mark.parametrize("old", sorted(MOVED))
+def test_an_old_module_path_re_exports_the_new_one(old: str) -> None:
+    alias = importlib.import_module(old)
+    homes = [importlib.import_module(m) for m in MOVED[old].split()]
+    assert set(homes[0].__all__) <= set(alias.__all__)  # everything the new module exports
+    for name in alias.__all__:
+        home = next(h for h in homes if name in h.__all__)
+        assert getattr(alias, name) is getattr(home, name), f"{old}.{name}"
+
+
+@pytest.mark.parametrize("module", sorted(OLD_NAMES))
+def test_names_import_from_where_they_did(module: str) -> None:
+    namespace: dict[str, object] = {}
+    exec(f"from {module} import {', '.join(OLD_NAMES[module])}", namespace)
+    assert all(namespace[n] is not None for n in OLD_NAMES[module])

@@ -171,6 +171,18 @@ class ModelPool:
         out["timeouts"] = th.zeros_like(out["dones"])  # type: ignore[arg-type]
         return out
 
+    def sample(self, n: int, generator: th.Generator | None = None) -> dict[str, Obs]:
+        """
+        Draw ``n`` stored rows uniformly with replacement: one ``th.randint(size, (n,))`` from
+        ``generator`` on the pool's device, then :meth:`rows` of those indices.
+
+        :param n: Number of rows
+        :param generator: Torch generator of the draw (default: torch's global one)
+        :return: As :meth:`rows`
+        """
+        idx = th.randint(self.size(), (int(n),), generator=generator, device=self.device)
+        return self.rows(idx)
+
     def resize(self, capacity: int) -> None:
         """
         Change the capacity, keeping the newest ``min(capacity, size)`` rows.

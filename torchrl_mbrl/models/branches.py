@@ -42,6 +42,7 @@ __all__ = [
     "BranchRows",
     "BranchStep",
     "FlatObservation",
+    "FunctionModel",
     "branch_step",
     "num_rows",
     "obs_map",
@@ -135,6 +136,41 @@ class BranchModel(Protocol):
         generator: torch.Generator | None = ...,
         allow_nonfinite: bool = ...,
     ) -> tuple[Tensor, Tensor | None, Tensor]: ...
+
+
+class FunctionModel:
+    """A :class:`BranchModel` from a function ``dynamics(obs [n, o], action [n, a]) -> next_obs``
+    (no learned reward: pass ``reward_fn=`` to :func:`branch_step`).
+
+    The function draws its own randomness (``generator`` is not passed on); its output is
+    reshaped to ``[n, o]`` on ``obs``'s device and may hold NaN/inf (those rows are cut).
+
+    Args:
+        dynamics (callable): ``(obs [n, o], action [n, a]) -> next_obs [n, o]`` (env units).
+
+    Examples:
+        >>> model = FunctionModel(lambda obs, action: obs + action)
+        >>> nxt, reward, member = model.sample(torch.zeros(2, 1), torch.ones(2, 1))
+        >>> nxt.tolist(), reward, member.shape
+        ([[1.0], [1.0]], None, torch.Size([0]))
+    """
+
+    def __init__(self, dynamics: Callable[[Tensor, Tensor], Tensor]) -> None:
+        self.dynamics = dynamics
+
+    def sample(
+        self,
+        obs: Tensor,
+        action: Tensor,
+        member: Tensor | None = None,
+        *,
+        propagation: str = "ts1",
+        generator: torch.Generator | None = None,
+        allow_nonfinite: bool = True,
+    ) -> tuple[Tensor, Tensor | None, Tensor]:
+        """``(next_obs [n, o], None, an empty member tensor)``; the keywords are ignored."""
+        nxt = self.dynamics(obs, action).reshape(-1, obs.shape[-1]).to(obs.device)
+        return nxt, None, torch.empty(0, dtype=torch.long, device=obs.device)
 
 
 class BranchStep(NamedTuple):

@@ -8,7 +8,10 @@ methods that combine short-horizon MPC with a learned value (POLO, LOOP, TD-MPC)
 a ``terminal_value`` and this module learns one while PETS collects
 (``PETS(..., terminal_value="sac")``, ``mbrl train pets --terminal-value sac``).
 Its settings are :class:`~torchrl_mbrl.pets.config.ValueConfig`; with ``value_branches``
-the SAC learner also learns from model branches (:mod:`~torchrl_mbrl.pets.value_pool`).
+the SAC learner also learns from model branches: the shared
+:func:`~torchrl_mbrl.models.branches.rollout_branches` into the shared
+:class:`~torchrl_mbrl.data.pool.ModelPool`, mixed by
+:func:`~torchrl_mbrl.data.pool.real_batch_size`, as MBPO's are.
 
 Two learners, both off-policy on the PETS loop's real transitions, with rewards and
 terminations from the task's own functions (the same ones the planner scores with, so the
@@ -38,15 +41,23 @@ import warnings
 from collections.abc import Callable
 from typing import Any, ClassVar
 
+import numpy as np
 import torch
+from gymnasium import spaces
 from torch import nn
 from torchrl.modules import MLP
 
+from torchrl_mbrl.data.pool import ModelPool, real_batch_size
 from torchrl_mbrl.envs.tasks import Task
+from torchrl_mbrl.models.branches import FunctionModel, rollout_branches
 from torchrl_mbrl.pets.config import ValueConfig
-from torchrl_mbrl.pets.value_pool import BranchPool, mixed_batch, roll_out_branches
 
 __all__ = ["SACValueLearner", "TDValueLearner", "ValueLearner", "make_value_learner"]
+
+
+#: the value replay's keys -> the :class:`~torchrl_mbrl.data.pool.ModelPool` rows' names
+_POOL_KEYS = {"obs": "observations", "action": "actions", "next_obs": "next_observations",
+              "reward": "rewards", "terminated": "dones"}
 
 
 def _mlp(n_in: int, n_out: int, hidden: tuple[int, ...], device: torch.device,
@@ -132,8 +143,12 @@ class ValueLearner(nn.Module):
         self._stat_count = 0
         self.dynamics: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None
         self.owed_branches = 0
-        #: the model branches' rows (``value_branches > 0``): :mod:`~torchrl_mbrl.pets.value_pool`
-        self.branch_pool = BranchPool(config.value_branch_capacity, device=self.device)
+        #: the model branches' rows (``value_branches > 0``); its storage is allocated (at
+        #: ``value_branch_capacity``) by the first push
+        self.branch_pool = ModelPool(
+            spaces.Box(-np.inf, np.inf, (self.obs_dim,), dtype=np.float32), self.action_dim,
+            capacity=0, device=self.device,
+        )
         self._branch_rows = 0
         self._branch_cut = 0
         self.reward_range = (math.inf, -math.inf)  # of the stored rewards (real and model)
@@ -150,19 +165,26 @@ class ValueLearner(nn.Module):
         """``[-1, 1]`` actions `[*, a]` to env units (what the dynamics and the task see)."""
         return self.action_low + 0.5 * (action + 1.0) * (self.action_high - self.action_low)
 
+    def _reward(self, obs: torch.Tensor, action: torch.Tensor,
+                next_obs: torch.Tensor) -> torch.Tensor:
+        """The task's reward `[n]` of transitions `[n, *]` (env-unit ``action``)."""
+        return torch.as_tensor(self.task.reward_fn(obs, action, next_obs)).reshape(obs.shape[0])
+
+    def _terminated(self, obs: torch.Tensor, action: torch.Tensor,
+                    next_obs: torch.Tensor) -> torch.Tensor:
+        """The task's termination, bool `[n]` (all False without a termination function)."""
+        n = obs.shape[0]
+        if self.task.termination_fn is None:
+            return torch.zeros(n, dtype=torch.bool, device=self.device)
+        return torch.as_tensor(self.task.termination_fn(obs, action, next_obs)).reshape(n).bool()
+
     @torch.no_grad()
     def _rows(self, obs: torch.Tensor, action: torch.Tensor,
               next_obs: torch.Tensor) -> dict[str, torch.Tensor]:
         """Replay rows of transitions `[n, *]` with env-unit ``action``: the task's reward and
         termination, the action scaled to ``[-1, 1]``."""
-        n = obs.shape[0]
-        reward = torch.as_tensor(self.task.reward_fn(obs, action, next_obs)).reshape(n)
-        if self.task.termination_fn is None:
-            terminated = torch.zeros(n, dtype=torch.bool, device=self.device)
-        else:
-            terminated = torch.as_tensor(
-                self.task.termination_fn(obs, action, next_obs)
-            ).reshape(n).bool()
+        reward = self._reward(obs, action, next_obs)
+        terminated = self._terminated(obs, action, next_obs)
         return {
             "obs": obs, "action": self.scale_action(action), "next_obs": next_obs,
             "reward": reward.to(self.device, torch.float32),
@@ -251,17 +273,36 @@ class ValueLearner(nn.Module):
         return value.clamp(lo + scale * bonus.min().clamp(max=0.0),
                            hi + scale * bonus.max().clamp(min=0.0))
 
-    def _push_model_rows(self, rows: dict[str, torch.Tensor]) -> None:
-        """Store model rows in :attr:`branch_pool`; their rewards widen :attr:`reward_range`."""
+    def _push_model_rows(self, rows: dict[str, torch.Tensor]) -> int:
+        """Store model rows (the replay's keys, `[n, *]`) in :attr:`branch_pool`, allocated at
+        ``value_branch_capacity`` by the first push; their rewards widen :attr:`reward_range`
+        first. Returns the rows the pool refused as non-finite."""
         self._note_rewards(rows["reward"])
-        self.branch_pool.push(rows)
+        pool = self.branch_pool
+        if pool.capacity == 0:
+            pool.resize(self.config.value_branch_capacity)
+        return pool.add(rows["obs"], rows["action"], rows["next_obs"], rows["reward"],
+                        rows["terminated"])
+
+    def _pool_rows(self) -> dict[str, torch.Tensor]:
+        """The pool's filled rows `[size, *]` in storage order, on the CPU, with the replay's
+        keys (a checkpoint's ``"pool"``; empty before the first push)."""
+        pool = self.branch_pool
+        if pool.capacity == 0:
+            return {}
+        n = pool.size()
+        stored = {"obs": pool.observations, "action": pool.actions,
+                  "next_obs": pool.next_observations, "reward": pool.rewards,
+                  "terminated": pool.dones}
+        return {key: t[:n].cpu() for key, t in stored.items()}  # type: ignore[index]
 
     @torch.no_grad()
     def _grow_branches(self) -> None:
         """Roll out the owed model branches into the model pool (needs :meth:`set_dynamics`):
         start states drawn uniformly from the real replay (one ``randint`` from
-        :attr:`generator`), then :func:`~torchrl_mbrl.pets.value_pool.roll_out_branches`
-        with the actor's sampled actions."""
+        :attr:`generator`), then :func:`~torchrl_mbrl.models.branches.rollout_branches` with
+        the actor's sampled actions, the task's reward and termination; rows with a
+        non-finite prediction are cut (and counted)."""
         if not self.owed_branches or self.dynamics is None or self._size == 0:
             return
         length = self.config.value_branch_length
@@ -269,20 +310,40 @@ class ValueLearner(nn.Module):
         n = min(self.owed_branches, -(-self.config.value_branch_capacity // length))
         self.owed_branches = 0
         idx = torch.randint(self._size, (n,), generator=self.generator, device=self.device)
-        rows, cut = roll_out_branches(
+        for out in rollout_branches(
             self._data["obs"][idx], length,
-            policy=lambda obs: self.unscale_action(self._branch_action(obs)),
-            dynamics=self.dynamics, score=self._rows, push=self._push_model_rows,
-        )
-        self._branch_rows += rows
-        self._branch_cut += cut
+            policy=self._branch_action, model=FunctionModel(self.dynamics),
+            termination=self._terminated, generator=self.generator,
+            to_env_action=self.unscale_action, reward_fn=self._reward,
+        ):
+            step = out.step
+            self._branch_cut += out.num_nonfinite
+            if step.action.shape[0] == 0:
+                break
+            refused = self._push_model_rows({
+                "obs": step.obs, "action": self.scale_action(step.env_action),
+                "next_obs": step.next_obs, "reward": step.reward.to(self.device, torch.float32),
+                "terminated": step.done.to(self.device, torch.float32),
+            })  # type: ignore[dict-item]
+            self._branch_rows += step.action.shape[0] - refused
+            self._branch_cut += refused
 
     def _batch(self) -> dict[str, torch.Tensor]:
-        """One gradient step's rows: real ones, mixed with model rows when there are any
-        (:func:`~torchrl_mbrl.pets.value_pool.mixed_batch`)."""
-        return mixed_batch(self._data, self._size, self.branch_pool,
-                           self.config.value_batch_size, self.config.value_real_ratio,
-                           self.generator)
+        """One gradient step's rows: :func:`~torchrl_mbrl.data.pool.real_batch_size` of them
+        (at least one) from the real replay, drawn and placed first (one ``randint`` over its
+        rows), the rest from :attr:`branch_pool` (one ``randint`` more; with model rows the
+        batch has the pool's keys), all from :attr:`generator`."""
+        size = self.config.value_batch_size
+        n_real = real_batch_size(size, self.config.value_real_ratio, self.branch_pool.size(),
+                                 min_real=1)
+        idx = torch.randint(self._size, (n_real,), generator=self.generator,
+                            device=self.device)
+        batch = {k: v[idx] for k, v in self._data.items()}
+        if n_real < size:
+            model = self.branch_pool.sample(size - n_real, self.generator)
+            batch = {key: torch.cat([batch[key], model[name]])  # type: ignore[list-item]
+                     for key, name in _POOL_KEYS.items()}
+        return batch
 
     # -- training -----------------------------------------------------------------------------
     def update(self, num_steps: int | None = None) -> int:
@@ -343,7 +404,7 @@ class ValueLearner(nn.Module):
             if self.config.value_branches:
                 out["value/branch_rows"] = float(self._branch_rows)
                 out["value/branch_nonfinite_cut"] = float(self._branch_cut)
-                out["value/model_pool"] = float(len(self.branch_pool))
+                out["value/model_pool"] = float(self.branch_pool.size())
         self._stats, self._stat_count = {}, 0
         self._branch_rows = self._branch_cut = 0
         return out
@@ -370,7 +431,7 @@ class ValueLearner(nn.Module):
         with ``add(..., owe=False)``)."""
         return {
             "owed_branches": self.owed_branches,
-            "pool": self.branch_pool.filled(),
+            "pool": self._pool_rows(),
             "pool_pos": self.branch_pool.pos,
             "kind": self.kind,
             "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
@@ -395,11 +456,12 @@ class ValueLearner(nn.Module):
         self.owed_updates = int(state["owed_updates"])
         self.num_updates = int(state["num_updates"])
         self.owed_branches = int(state.get("owed_branches", 0))
-        self.branch_pool.clear()
+        self.branch_pool.resize(0)  # empty, its storage dropped
         pool = state.get("pool") or {}
         if pool and next(iter(pool.values())).shape[0]:
             self._push_model_rows({k: v.to(self.device) for k, v in pool.items()})
-            self.branch_pool.pos = int(state["pool_pos"])
+            if self.branch_pool.full:  # else the rows were pushed at 0 and pos is their count
+                self.branch_pool.pos = int(state["pool_pos"]) % self.branch_pool.capacity
 
 
 class SACValueLearner(ValueLearner):

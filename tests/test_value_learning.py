@@ -160,8 +160,8 @@ class TestModelBranches:
         assert v.owed_branches == 6
         v.update(1)
         assert v.owed_branches == 0
-        n = len(v.branch_pool)
-        pool = {k: t[:n] for k, t in v.branch_pool.rows.items()}
+        n = v.branch_pool.size()
+        pool = v.checkpoint_state()["pool"]  # the filled rows, as a checkpoint keeps them
         from_zero = int((pool["obs"] == 0).sum())  # branches started at 0 (the rest at 3)
         # from 0: 0 -> 1 -> 2, then cut; from 3: 3 -> 4 -> 5, terminated
         assert n == 12 and 0 < from_zero < 6
@@ -181,14 +181,36 @@ class TestModelBranches:
         v.set_dynamics(lambda obs, action: obs + 100.0)  # model rows have next_obs >= 100
         v.add(torch.zeros(2, 1), torch.zeros(2, 1), torch.ones(2, 1))
         v.update(1)  # 8 branches owed, only the 6 the pool can hold are rolled out
-        assert len(v.branch_pool) == 6 and v.branch_pool.pos == 0 and v.owed_branches == 0
+        assert v.branch_pool.size() == 6 and v.branch_pool.pos == 0 and v.owed_branches == 0
         v.add(torch.zeros(1, 1), torch.zeros(1, 1), torch.ones(1, 1))
         v.update(1)  # 4 more overwrite the oldest 4
-        assert len(v.branch_pool) == 6 and v.branch_pool.pos == 4
+        assert v.branch_pool.size() == 6 and v.branch_pool.pos == 4
         batch = v._batch()
         assert batch["obs"].shape == (16, 1)
         assert bool((batch["next_obs"][:4] == 1).all())  # 25 % real rows first
         assert bool((batch["next_obs"][4:] == 100).all())
+
+    def test_a_batch_keeps_one_real_row_and_draws_real_rows_first(self):
+        # value_real_ratio * batch_size rounds to 0: one real row still leads the batch; the
+        # draws are one randint over the real rows, then the pool's one randint
+        cfg = ValueConfig(terminal_value="sac", value_branches=2, value_real_ratio=0.01,
+                          value_batch_size=16, value_hidden_sizes=(8,), value_utd=0)
+        v = SACValueLearner(chain_task(100), -ONE, ONE, cfg, seed=0)
+        v.set_dynamics(lambda obs, action: obs + 100.0)
+        v.add(torch.zeros(3, 1), torch.zeros(3, 1), torch.ones(3, 1))
+        v.update(1)
+        state = v.generator.get_state()
+        batch = v._batch()
+        assert bool((batch["next_obs"][:1] == 1).all())
+        assert bool((batch["next_obs"][1:] >= 100).all())
+        g = torch.Generator().set_state(state)
+        real = torch.randint(3, (1,), generator=g)
+        model = v.branch_pool.sample(15, g)
+        torch.testing.assert_close(batch["obs"], torch.cat([v._data["obs"][real],
+                                                            model["observations"]]))
+        torch.testing.assert_close(batch["terminated"], torch.cat([
+            v._data["terminated"][real], model["dones"]]))
+        assert v.generator.get_state().equal(g.get_state())
 
     def test_branches_let_the_actor_find_what_the_real_data_never_tried(self):
         # the one-step bandit, with real actions only in [-1, -0.6]: the critic cannot see the
@@ -226,7 +248,7 @@ class TestModelBranches:
         again = PETS("Pendulum-v1", seed=3, **cfg).learn(3)
         planned = [r for r in whole.history if not r["random"]]
         assert all(r["value/branch_rows"] > 0 for r in planned)
-        assert planned[-1]["value/model_pool"] == len(whole.value.branch_pool) > 0
+        assert planned[-1]["value/model_pool"] == whole.value.branch_pool.size() > 0
         assert [r["return"] for r in again.history] == [r["return"] for r in whole.history]
         part = PETS("Pendulum-v1", seed=3, out_dir=tmp_path / "run", **cfg).learn(2)
         del part
@@ -234,8 +256,10 @@ class TestModelBranches:
         assert [r["return"] for r in resumed.history] == [r["return"] for r in whole.history]
         for k, w in _weights(whole).items():
             torch.testing.assert_close(w, _weights(resumed)[k], rtol=0, atol=0)
-        torch.testing.assert_close(resumed.value.branch_pool.rows["obs"],
-                                   whole.value.branch_pool.rows["obs"])
+        assert resumed.value.branch_pool.pos == whole.value.branch_pool.pos
+        for key, rows in whole.value.checkpoint_state()["pool"].items():
+            torch.testing.assert_close(resumed.value.checkpoint_state()["pool"][key], rows,
+                                       rtol=0, atol=0)
 
 
 def test_a_diverging_value_warns():

@@ -274,9 +274,8 @@ class ValueLearner(nn.Module):
                            hi + scale * bonus.max().clamp(min=0.0))
 
     def _push_model_rows(self, rows: dict[str, torch.Tensor]) -> int:
-        """Store model rows (the replay's keys, `[n, *]`) in :attr:`branch_pool`, allocated at
-        ``value_branch_capacity`` by the first push; their rewards widen :attr:`reward_range`
-        first. Returns the rows the pool refused as non-finite."""
+        """Store model rows (the replay's keys) in :attr:`branch_pool` (allocated by the first
+        push), their rewards widening :attr:`reward_range` first; returns the rows it refused."""
         self._note_rewards(rows["reward"])
         pool = self.branch_pool
         if pool.capacity == 0:
@@ -290,11 +289,8 @@ class ValueLearner(nn.Module):
         pool = self.branch_pool
         if pool.capacity == 0:
             return {}
-        n = pool.size()
-        stored = {"obs": pool.observations, "action": pool.actions,
-                  "next_obs": pool.next_observations, "reward": pool.rewards,
-                  "terminated": pool.dones}
-        return {key: t[:n].cpu() for key, t in stored.items()}  # type: ignore[index]
+        n = pool.size()  # views of the storage, as the pool's rows were always saved
+        return {key: getattr(pool, name)[:n].cpu() for key, name in _POOL_KEYS.items()}
 
     @torch.no_grad()
     def _grow_branches(self) -> None:
@@ -329,15 +325,12 @@ class ValueLearner(nn.Module):
             self._branch_cut += refused
 
     def _batch(self) -> dict[str, torch.Tensor]:
-        """One gradient step's rows: :func:`~torchrl_mbrl.data.pool.real_batch_size` of them
-        (at least one) from the real replay, drawn and placed first (one ``randint`` over its
-        rows), the rest from :attr:`branch_pool` (one ``randint`` more; with model rows the
-        batch has the pool's keys), all from :attr:`generator`."""
+        """One gradient step's rows: :func:`~torchrl_mbrl.data.pool.real_batch_size` (at least
+        one) real rows drawn first and placed first, then the pool's, all from :attr:`generator`."""
         size = self.config.value_batch_size
         n_real = real_batch_size(size, self.config.value_real_ratio, self.branch_pool.size(),
                                  min_real=1)
-        idx = torch.randint(self._size, (n_real,), generator=self.generator,
-                            device=self.device)
+        idx = torch.randint(self._size, (n_real,), generator=self.generator, device=self.device)
         batch = {k: v[idx] for k, v in self._data.items()}
         if n_real < size:
             model = self.branch_pool.sample(size - n_real, self.generator)

@@ -9,8 +9,8 @@ ensemble learns only the dynamics. :class:`PETSConfig` holds every setting of a 
 Modules: :mod:`~torchrl_mbrl.pets.config` (the settings, presets and random streams),
 :mod:`~torchrl_mbrl.pets.loop` (the :class:`PETS` trainer), :mod:`~torchrl_mbrl.pets.persistence`
 (its checkpoint), :mod:`~torchrl_mbrl.pets.episode_lenses` (the lens keys of its rows),
-:mod:`~torchrl_mbrl.pets.terminal_value` (learned terminal values, an extension) with
-:mod:`~torchrl_mbrl.pets.value_pool`, and :mod:`~torchrl_mbrl.pets.cli` (``mbrl train pets``).
+:mod:`~torchrl_mbrl.pets.terminal_value` (learned terminal values, an extension, on the
+shared model pool and branch rollout) and :mod:`~torchrl_mbrl.pets.cli` (``mbrl train pets``).
 """
 
 from torchrl_mbrl.pets.cli import cli_main

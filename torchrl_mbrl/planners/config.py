@@ -20,7 +20,8 @@ class PlannerConfig(Config):
     5 CEM iterations, 350 candidates, top 35, 20 particles, TS∞, risk-neutral mean);
     ``PETSPlanner``, ``CEMOptimizer``, ``ICEMOptimizer`` and ``make_optimizer`` read their
     keyword defaults from here. CLI flags: ``--horizon``, ``--iters``, ``--candidates``,
-    ``--top-candidates``, ``--particles``, ``--propagation``, ``--objective``, ``--optimizer``, ``--bf16``, ...
+    ``--top-candidates``, ``--particles``, ``--propagation``, ``--objective``, ``--optimizer``,
+    ``--bf16``, ...
 
     Examples:
         >>> cfg = PlannerConfig().replace(num_candidates=20, top_k=4, bf16=True)

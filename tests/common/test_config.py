@@ -126,6 +126,12 @@ class _Toy(RunDirMixin):
         return path
 
     @classmethod
+    def from_config(cls, env: str, config: _Cfg, *, seed: int | None = None,
+                    device: str = "cpu", out_dir: Path | None = None,
+                    overwrite: bool = False) -> _Toy:
+        return cls(config, out_dir)
+
+    @classmethod
     def load(cls, path: Path) -> _Toy:
         state = json.loads(cls.checkpoint_file(path).read_text())
         return cls(_Cfg.from_dict(state["config"]), Path(path), rows=state["rows"])

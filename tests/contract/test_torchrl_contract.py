@@ -348,9 +348,11 @@ class TestTorchRLPlannersOverModelEnv:
         env = toy_env(toy_model)
         planner = CEMPlanner(env, planning_horizon=5, optim_steps=3, num_candidates=32, top_k=4)
         td = env.reset(TensorDict({"observation": torch.tensor([1.0, 0.0])}, []))
-        action = planner(td.clone())["action"]
-        assert action.shape == (1,) and env.action_spec.is_in(action)
-        assert float(action) < 0  # pushes x_0 towards 0
+        for seed in range(3):  # torchrl's CEM samples from the global RNG: fix it, not the order
+            torch.manual_seed(seed)
+            action = planner(td.clone())["action"]
+            assert action.shape == (1,) and env.action_spec.is_in(action)
+            assert float(action) < 0  # pushes x_0 towards 0
 
     def test_torchrl_cem_planner_drives_a_float64_gym_env(self) -> None:
         # item 3: "Input dtypes must be the same" as the policy of GymEnv(InvertedPendulum-v5)

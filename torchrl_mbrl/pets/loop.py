@@ -284,36 +284,6 @@ class PETS(PETSCheckpoint):
         self.last_fit: dict[str, Any] = {}
         self.open_run_dir(out_dir, overwrite=overwrite)
 
-    @classmethod
-    def from_config(
-        cls,
-        env: str | gym.Env | EnvBase,
-        config: PETSConfig,
-        *,
-        seed: int | None = None,
-        device: torch.device | str = "cpu",
-        out_dir: str | os.PathLike[str] | None = None,
-        overwrite: bool = False,
-    ) -> PETS:
-        """A fresh agent on ``env`` with exactly ``config``: the one way the CLI, the registry
-        and the sweep build PETS (:meth:`torchrl_mbrl.runs.agent.Agent.from_config`).
-
-        Args:
-            env (str or gymnasium.Env or torchrl EnvBase): as for :class:`PETS`.
-            config (PETSConfig): the run's settings, used as they are.
-
-        Keyword Args:
-            seed, device, out_dir, overwrite: as for :class:`PETS`.
-
-        Examples:
-            >>> cfg = PETSConfig.for_env("Pendulum-v1").replace(episodes=0, progress=False)
-            >>> PETS.from_config("Pendulum-v1", cfg, seed=0).config == cfg
-            True
-        """
-        if not isinstance(config, PETSConfig):
-            raise TypeError(f"config must be a PETSConfig, got {type(config).__name__}.")
-        return cls(env, config, seed=seed, device=device, out_dir=out_dir, overwrite=overwrite)
-
     def _value_dynamics(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """The learned value's model branches: next observations `[N, o]` of ``obs [N, o]``
         under env-unit ``action [N, a]``, one elite member per row (TS1), drawn from the value's

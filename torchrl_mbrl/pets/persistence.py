@@ -46,6 +46,7 @@ class PETSCheckpoint(CheckpointMixin):
     :meth:`load_checkpoint_state`); :class:`PETS` builds it.
     """
 
+    config_class = PETSConfig
     checkpoint_required: ClassVar[tuple[str, ...]] = (
         "config", "env_id", "model", "device_rngs", "planner", "data", "rows", "counters",
     )

@@ -46,6 +46,7 @@ class PILCOCheckpoint(CheckpointMixin):
     and restores them (:meth:`checkpoint_state`, :meth:`load_checkpoint_state`).
     """
 
+    config_class = PILCOConfig
     checkpoint_required: ClassVar[tuple[str, ...]] = (
         "config", "env_id", "controller", "gp", "inputs", "targets", "rng",
     )

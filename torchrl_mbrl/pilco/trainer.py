@@ -212,36 +212,6 @@ class PILCO(PILCOCheckpoint):
         self._clock(None)
         self.open_run_dir(out_dir, overwrite=overwrite)
 
-    @classmethod
-    def from_config(
-        cls,
-        env: str | gym.Env,
-        config: PILCOConfig,
-        *,
-        seed: int | None = None,
-        device: str | torch.device = "cpu",
-        out_dir: str | os.PathLike[str] | None = None,
-        overwrite: bool = False,
-    ) -> PILCO:
-        """A fresh trainer on ``env`` with exactly ``config``: the one way the CLI, the
-        registry and the sweep build PILCO (:meth:`torchrl_mbrl.runs.agent.Agent.from_config`).
-
-        Args:
-            env (str or gym.Env): as for :class:`PILCO`.
-            config (PILCOConfig): the run's settings, used as they are.
-
-        Keyword Args:
-            seed, device, out_dir, overwrite: as for :class:`PILCO`.
-
-        Examples:
-            >>> cfg = PILCOConfig.for_env("Pendulum-v1").replace(num_basis=3, progress=False)
-            >>> PILCO.from_config("Pendulum-v1", cfg, seed=0).config == cfg
-            True
-        """
-        if not isinstance(config, PILCOConfig):
-            raise TypeError(f"config must be a PILCOConfig, got {type(config).__name__}.")
-        return cls(env, config, seed=seed, device=device, out_dir=out_dir, overwrite=overwrite)
-
     @property
     def budget_done(self) -> int:
         """PILCO trials run so far (the random rollouts of trial 0 not counted)."""

@@ -120,9 +120,40 @@ class CheckpointMixin(RunDirMixin):
 
     checkpoint_required: ClassVar[tuple[str, ...]] = ()
     run_dir_x_key: ClassVar[str] = "env_steps"
+    #: the agent's config class (:meth:`from_config` refuses any other)
+    config_class: ClassVar[type]
 
     config: Any
     env_id: str | None
+
+    @classmethod
+    def from_config(
+        cls,
+        env: Any,
+        config: Any,
+        *,
+        seed: int | None = None,
+        device: torch.device | str = "cpu",
+        out_dir: str | os.PathLike[str] | None = None,
+        overwrite: bool = False,
+    ) -> Any:
+        """A fresh agent on ``env`` with exactly ``config`` (a :attr:`config_class`): the one
+        way the CLI, the registry and the sweep build it
+        (:meth:`torchrl_mbrl.runs.agent.Agent.from_config`).
+
+        Args:
+            env: an env id or env, as the agent's constructor takes it.
+            config: the run's settings, used as they are.
+
+        Keyword Args:
+            seed, device, out_dir, overwrite: as for the agent's constructor.
+        """
+        if not isinstance(config, cls.config_class):
+            raise TypeError(
+                f"config must be a {cls.config_class.__name__}, got {type(config).__name__}."
+            )
+        return cls(env, config, seed=seed, device=device, out_dir=out_dir,  # type: ignore[call-arg]
+                   overwrite=overwrite)
 
     # -- the declared state ----------------------------------------------------------------
     def checkpoint_state(self) -> dict[str, Any]:

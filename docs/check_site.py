@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("torchrl_mbrl", "sb3_mbrl")
 # private helpers with an __all__ of their own, documented through the names they serve, and
 # old module paths kept as aliases (their names are documented where they are defined)
-UNDOCUMENTED_MODULES = {"torchrl_mbrl._common.lazy", "torchrl_mbrl.value"}
+UNDOCUMENTED_MODULES = {"torchrl_mbrl._common.lazy", "torchrl_mbrl.value", "sb3_mbrl.value"}
 
 PAGES = {
     "landing": ("", "torchrl_mbrl / sb3_mbrl"),

@@ -146,7 +146,10 @@ class CheckpointMixin(RunDirMixin):
             config: the run's settings, used as they are.
 
         Keyword Args:
-            seed, device, out_dir, overwrite: as for the agent's constructor.
+            seed (int, optional): the run's seed.
+            device (torch.device or str): where the agent keeps its tensors.
+            out_dir (str or Path, optional): the run directory.
+            overwrite (bool): replace a run already in ``out_dir``.
         """
         if not isinstance(config, cls.config_class):
             raise TypeError(

@@ -94,9 +94,9 @@ class Agent(Protocol):
         ...
 
 
-_MEMBERS = (
-    "algo_name", "budget_done", "checkpoint_name", "checkpoint_path", "config", "from_config",
-    "history", "learn", "load", "save", "summary", "write_checkpoint",
+# the Protocol's members, read off its class body (declared once, above)
+_MEMBERS = tuple(
+    sorted(n for n in {**Agent.__annotations__, **vars(Agent)} if not n.startswith("_"))
 )
 
 

@@ -9,11 +9,20 @@ from stable_baselines3.common.vec_env import VecEnv
 __all__ = ["gym_env_id", "has_compute_reward", "make_env_for", "vec_env_id"]
 
 
-def make_env_for(env_id: str, policy: Any) -> Any:
-    """The env ``MBPO(policy, env_id)`` builds (goal dicts kept for ``MultiInputPolicy``)."""
+def make_env_for(env_id: str, policy: Any, observation: str = "standard") -> Any:
+    """The env ``MBPO(policy, env_id)`` builds.
+
+    ``observation="standard"``: gymnasium's standard observation, the one
+    ``SAC(policy, env_id)`` sees (no task ``make_kwargs``); ``"make_env"``: the registered
+    task's observation (:func:`torchrl_mbrl.envs.make_env`; agents saved before MBPO used the
+    standard one). Goal dicts are flattened for ``MlpPolicy`` and kept for
+    ``MultiInputPolicy``.
+    """
     from torchrl_mbrl.envs.wrappers import FlattenGoalObservation, make_env
 
-    env = make_env(env_id)
+    if observation not in ("standard", "make_env"):
+        raise ValueError(f"observation must be 'standard' or 'make_env', got {observation!r}.")
+    env = make_env(env_id, task_kwargs=observation == "make_env")
     multi = policy == "MultiInputPolicy" or getattr(policy, "__name__", "") == "MultiInputPolicy"
     if multi and isinstance(env, FlattenGoalObservation):
         env = env.env

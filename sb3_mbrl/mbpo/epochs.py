@@ -207,7 +207,9 @@ class EpochLogMixin:
             return None, None
         env = self.__dict__.get("_eval_env")
         if env is None:
-            env = self._eval_env = make_env_for(self._made_env_id, self.policy_class)
+            env = self._eval_env = make_env_for(
+                self._made_env_id, self.policy_class, self._made_env_observation
+            )
         seq = np.random.SeedSequence([self._stream_seeds["evaluation"], int(index)])
         returns, successes = [], []
         for seed in seq.generate_state(episodes):

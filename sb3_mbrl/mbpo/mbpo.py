@@ -77,8 +77,14 @@ class MBPO(
     unchanged through a branch (a warning says so). Refused at construction: image
     observations (``CnnPolicy``) and Discrete/MultiDiscrete observations.
 
+    Observations: the policy sees the env's own observation. An id is built with gymnasium's
+    standard observation, the one ``SAC(policy, env_id)`` sees (HalfCheetah-v5 17 dims, not the
+    18 of :func:`torchrl_mbrl.envs.make_env`, which keeps the root ``x`` for a known reward
+    that MBPO does not use: it learns the reward).
+
     Termination of model transitions: ``termination_fn`` if given, else the registered
-    :class:`torchrl_mbrl.envs.Task` of the env's id, else (EXTENSION, NOT ORIGINAL MBPO, whose
+    :class:`torchrl_mbrl.envs.Task` of the env's id (over the observation the env has:
+    :func:`torchrl_mbrl.envs.task_for_observation`), else (EXTENSION, NOT ORIGINAL MBPO, whose
     code uses hand-written termination functions) a learned
     :class:`torchrl_mbrl.models.TerminationModel` trained at every model fit on the real
     terminations (time-limit truncations are not terminations), with one warning naming
@@ -127,8 +133,9 @@ class MBPO(
     :param policy: The policy model to use (``"MlpPolicy"``, ``"MultiInputPolicy"`` or a
         ``SACPolicy`` subclass)
     :param env: The environment to learn from (a gym env, a VecEnv, or an id; ids are built
-        with :func:`torchrl_mbrl.envs.make_env`, which applies the task's make kwargs and
-        flattens goal dicts unless the policy is ``"MultiInputPolicy"``)
+        with :func:`torchrl_mbrl.envs.make_env` without the task's make kwargs, i.e. with
+        gymnasium's standard observation, goal dicts flattened unless the policy is
+        ``"MultiInputPolicy"``)
     :param learning_rate: SAC learning rate (config: 3e-4)
     :param buffer_size: Real replay buffer size (config: 1_000_000)
     :param learning_starts: Random-action steps before SAC updates and the first model fit
@@ -263,6 +270,7 @@ class MBPO(
         self._goal_reward: bool | None = None
         self._env_id: str | None = env_id
         self._made_env_id = made_env_id  # evaluation envs and load(run_dir) rebuild from it
+        self._made_env_observation = "standard"  # which observation (make_env_for) it has
         self._last_model_train_step: int | None = None
         self._num_model_fits = 0
         # latest model/* values, kept after the logger dumps (copied into the history rows)

@@ -10,7 +10,7 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.vec_env import VecNormalize
 
-from torchrl_mbrl.envs.tasks import Task, get_task
+from torchrl_mbrl.envs.tasks import Task, task_for_observation
 from torchrl_mbrl.models.branches import (
     BranchRows,
     Obs,
@@ -40,18 +40,14 @@ class ModelMixin:
         task = None
         if self._env_id is not None:
             try:
-                task = get_task(self._env_id)
-            except KeyError:
+                # the registered task, or its view over gymnasium's standard observation
+                task = task_for_observation(self._env_id, full_dim)
+            except ValueError as err:
+                if not self._layout.is_dict:
+                    raise ValueError(
+                        f"{err} Or pass termination_fn=... for this observation."
+                    ) from None
                 task = None
-        if task is not None and task.obs_dim != full_dim:
-            if not self._layout.is_dict:
-                raise ValueError(
-                    f"the registered Task of {self._env_id} expects {task.obs_dim} observation "
-                    f"dims, the env has {full_dim}. Build the env with "
-                    f"torchrl_mbrl.envs.make_env({self._env_id!r}) (it applies the task's make "
-                    "kwargs), or pass termination_fn=... for this observation."
-                )
-            task = None
         if fn is not None:
             if isinstance(fn, Task):
                 return fn, fn.termination, None

@@ -493,10 +493,13 @@ class PersistenceMixin:
                         "(the same env) to resume it."
                     )
         made_env_id = None
+        # zips written before MBPO built gymnasium's standard observation hold no
+        # _made_env_observation: their envs had the task's (make_env) observation
+        observation = saved.get("_made_env_observation", "make_env") if saved else "standard"
         if isinstance(env, str):
             made_env_id = env
             policy = (saved.get(CONFIG_KEY) or {}).get("policy", "MlpPolicy")
-            env = make_env_for(env, policy)
+            env = make_env_for(env, policy, observation)
         model = super().load(
             path,
             env=env,
@@ -508,6 +511,8 @@ class PersistenceMixin:
         )
         if made_env_id is not None:
             model._made_env_id = made_env_id
+            model._made_env_observation = observation
+        model.__dict__.setdefault("_made_env_observation", observation)
         model._resumed = isinstance(path, pathlib.Path) and model._read_resume_state(path)
         model._open_run_dir(
             out_dir, model.config.to_dict(), title=f"MBPO {model.env_id} seed {model.seed}",
@@ -613,11 +618,13 @@ class PersistenceMixin:
             )
         task = None
         if config.get("task") is not None:
-            from torchrl_mbrl.envs.tasks import get_task
+            from torchrl_mbrl.envs.tasks import task_for_observation
 
             try:
-                task = get_task(config["task"])
-            except KeyError as err:
+                task = task_for_observation(config["task"], config["obs_dim"])
+                if task is None:
+                    raise KeyError(config["task"])
+            except (KeyError, ValueError) as err:
                 raise CheckpointError(
                     f"{str(path)!r} was saved with the Task of {config['task']!r}, which is not "
                     "registered here: call torchrl_mbrl.envs.register_task first."

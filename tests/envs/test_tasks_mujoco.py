@@ -256,3 +256,60 @@ class TestTaskMetadata:
         pre = task.obs_preprocess(torch.as_tensor(obs)[None])
         torch.testing.assert_close(pre[0, -1], torch.cos(torch.as_tensor(obs[dim])))
         env.close()
+
+
+class TestStandardView:
+    """The locomotion Tasks over gymnasium's standard observation (root x dropped)."""
+
+    @pytest.mark.parametrize("env_id", LOCOMOTION)
+    def test_standard_observation_is_the_make_env_one_without_x(self, env_id: str) -> None:
+        task = get_task(env_id)
+        standard, kept = gym.make(env_id), make_env(env_id)
+        a, _ = standard.reset(seed=3)
+        b, _ = kept.reset(seed=3)
+        np.testing.assert_array_equal(a, b[list(task.standard_obs_dims)])
+        for _ in range(5):
+            action = standard.action_space.sample()
+            a = standard.step(action)[0]
+            b = kept.step(action)[0]
+        np.testing.assert_array_equal(a, b[list(task.standard_obs_dims)])
+        assert standard.observation_space.shape == (task.standard_obs_dim,)
+
+    @pytest.mark.parametrize(
+        ("env_id", "policy"),
+        [(e, p) for e in LOCOMOTION for p in POLICIES] + [(e, "drop") for e in sorted(DROP_Z)],
+    )
+    def test_termination_matches_env(self, env_id: str, policy: str) -> None:
+        data = _rollout(env_id, policy)
+        view = get_task(env_id).standard_view()
+        dims = list(get_task(env_id).standard_obs_dims)
+        obs, next_obs = data["obs"][:, dims], data["next_obs"][:, dims]
+        assert view.obs_dim == len(dims) and view.observation == "standard"
+        terminated = view.termination(obs, data["action"], next_obs)
+        assert torch.equal(terminated, data["terminated"])
+
+    def test_renumbered_dims_and_refused_reward(self) -> None:
+        view = get_task("HalfCheetah-v5").standard_view()
+        assert view.angle_dims == (1,) and view.model_input_exclude_dims == ()
+        assert dict(view.make_kwargs) == {}
+        env = gym.make("HalfCheetah-v5")
+        obs, _ = env.reset(seed=0)
+        assert obs[1] == env.unwrapped.data.qpos[2]  # the root pitch
+        zeros = torch.zeros(2, 17)
+        with pytest.raises(ValueError, match=r"needs dims \[0\].*make_env"):
+            view.reward(zeros, torch.zeros(2, 6), zeros)
+
+    @pytest.mark.parametrize("env_id", sorted(set(IDS) - set(LOCOMOTION)))
+    def test_same_observation_is_the_task_itself(self, env_id: str) -> None:
+        task = get_task(env_id)
+        assert task.standard_view() is task and task.standard_obs_dim == task.obs_dim
+        assert gym.make(env_id).observation_space.shape == (task.obs_dim,)
+
+    def test_task_for_observation(self) -> None:
+        from torchrl_mbrl.envs import task_for_observation
+
+        assert task_for_observation("Walker2d-v5", 18) is get_task("Walker2d-v5")
+        assert task_for_observation("Walker2d-v5", 17).observation == "standard"
+        assert task_for_observation("NoSuchEnv-v0", 3) is None
+        with pytest.raises(ValueError, match="17 or 18 observation dims, the env has 5"):
+            task_for_observation("Walker2d-v5", 5)

@@ -89,7 +89,10 @@ class TestMBPOLearnedTermination:
 
     def test_termination_fn_and_task_take_precedence(self) -> None:
         model = MBPO("MlpPolicy", "Hopper-v5", **_tiny())
-        assert model.termination_model is None and model._task is get_task("Hopper-v5")
+        # the registered task over the standard observation MBPO's policy sees (no root x)
+        assert model.termination_model is None
+        assert model._task.env_id == "Hopper-v5" and model._task.observation == "standard"
+        assert model._task.obs_dim == get_task("Hopper-v5").obs_dim - 1
         fn = lambda o, a, n: torch.zeros(n.shape[:-1], dtype=torch.bool)  # noqa: E731
         model = MBPO("MlpPolicy", gym.make("MountainCarContinuous-v0"), **_tiny(termination_fn=fn))
         assert model.termination_model is None and model._termination is fn

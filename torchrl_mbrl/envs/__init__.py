@@ -13,7 +13,14 @@ from torchrl_mbrl._common.lazy import lazy_exports
 if TYPE_CHECKING:
     from torchrl_mbrl.envs.cartpole_swingup import DEFAULT_ENV
     from torchrl_mbrl.envs.model_env import ModelEnv
-    from torchrl_mbrl.envs.tasks import Task, find_task, get_task, list_tasks, register_task
+    from torchrl_mbrl.envs.tasks import (
+        Task,
+        find_task,
+        get_task,
+        list_tasks,
+        register_task,
+        task_for_observation,
+    )
     from torchrl_mbrl.envs.transforms import FlattenGoal
     from torchrl_mbrl.envs.wrappers import (
         GOAL_KEYS,
@@ -35,6 +42,7 @@ _EXPORTS = {
     "list_tasks": "torchrl_mbrl.envs.tasks",
     "make_env": "torchrl_mbrl.envs.wrappers",
     "register_task": "torchrl_mbrl.envs.tasks",
+    "task_for_observation": "torchrl_mbrl.envs.tasks",
 }
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())
 
@@ -51,4 +59,5 @@ __all__ = [
     "list_tasks",
     "make_env",
     "register_task",
+    "task_for_observation",
 ]

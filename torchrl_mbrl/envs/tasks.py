@@ -20,7 +20,14 @@ from typing import Any
 
 import torch
 
-__all__ = ["Task", "find_task", "get_task", "list_tasks", "register_task"]
+__all__ = [
+    "Task",
+    "find_task",
+    "get_task",
+    "list_tasks",
+    "register_task",
+    "task_for_observation",
+]
 
 RewardFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -56,6 +63,14 @@ class Task:
             (e.g. ``exclude_current_positions_from_observation=False`` for HalfCheetah).
         notes (str): what the task changes about the env's default observation, if anything.
         max_episode_steps (int, optional): the env's time limit, for reference.
+        standard_obs_dims (tuple of int, optional): where ``make_kwargs`` add dimensions to
+            the env's standard observation (what ``gymnasium.make(env_id)`` returns), the
+            indices of this task's observation that form the standard one, in order.
+            ``None``: the two are the same. The added dims must be ones the termination does
+            not read (the root ``x`` of the locomotion tasks): :meth:`standard_view` fills
+            them with zeros.
+        observation (str): which observation ``obs`` is: ``"make_env"`` (the one
+            :func:`make_env` returns), or ``"standard"`` for a :meth:`standard_view`.
     """
 
     env_id: str
@@ -69,6 +84,57 @@ class Task:
     make_kwargs: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     notes: str = ""
     max_episode_steps: int | None = None
+    standard_obs_dims: tuple[int, ...] | None = None
+    observation: str = "make_env"
+
+    # --- the standard observation ------------------------------------------------------
+    @property
+    def standard_obs_dim(self) -> int:
+        """Size of the env's standard observation (``gymnasium.make(env_id)``'s)."""
+        return self.obs_dim if self.standard_obs_dims is None else len(self.standard_obs_dims)
+
+    def standard_view(self) -> Task:
+        """This task over the env's standard observation (``gymnasium.make(env_id)``'s).
+
+        Returns ``self`` where the two observations are the same. Otherwise a :class:`Task`
+        with ``obs_dim = standard_obs_dim``, ``observation="standard"``, no ``make_kwargs``,
+        the angle and model-input-excluded dims renumbered, and the termination evaluated on
+        the standard observation with the added dims set to zero (they are ones the
+        termination does not read). Its reward raises: the known reward needs what the
+        standard observation lacks (e.g. HalfCheetah's forward reward needs the root ``x``).
+        An agent that learns the reward (MBPO) needs only the termination.
+
+        Examples:
+            >>> from torchrl_mbrl.envs import get_task
+            >>> view = get_task("Hopper-v5").standard_view()
+            >>> view.obs_dim, view.observation, dict(view.make_kwargs)
+            (11, 'standard', {})
+        """
+        dims = self.standard_obs_dims
+        if dims is None:
+            return self
+        index = {d: i for i, d in enumerate(dims)}
+        dropped = tuple(d for d in range(self.obs_dim) if d not in index)
+        termination = (
+            None if self.termination_fn is None
+            else _OnStandardObservation(self.termination_fn, dims, self.obs_dim)
+        )
+        return Task(
+            self.env_id,
+            obs_dim=len(dims),
+            action_dim=self.action_dim,
+            reward_fn=_RewardNeedsDims(self.env_id, dropped),
+            termination_fn=termination,
+            angle_dims=tuple(index[d] for d in self.angle_dims if d in index),
+            model_input_exclude_dims=tuple(
+                index[d] for d in self.model_input_exclude_dims if d in index
+            ),
+            make_kwargs={},
+            notes=f"{self.env_id} over gymnasium's standard observation (dims {list(dims)} "
+            f"of the make_env observation); the known reward needs dims {list(dropped)}.",
+            max_episode_steps=self.max_episode_steps,
+            observation="standard",
+        )
 
     # --- batched functions -------------------------------------------------------------
     def _prepare(
@@ -166,6 +232,39 @@ class Task:
         return torch.cat([obs[..., keep], torch.sin(angles), torch.cos(angles)], dim=-1)
 
 
+class _OnStandardObservation:
+    """A ``(obs, action, next_obs)`` function of the make_env observation, evaluated on the
+    standard one: the standard dims scattered into ``[..., obs_dim]``, the others zero."""
+
+    def __init__(self, fn: RewardFn, dims: tuple[int, ...], obs_dim: int) -> None:
+        self.fn, self.dims, self.obs_dim = fn, tuple(dims), int(obs_dim)
+
+    def _lift(self, obs: torch.Tensor) -> torch.Tensor:
+        full = obs.new_zeros(*obs.shape[:-1], self.obs_dim)
+        full[..., list(self.dims)] = obs
+        return full
+
+    def __call__(
+        self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor
+    ) -> torch.Tensor:
+        return self.fn(self._lift(obs), action, self._lift(next_obs))
+
+
+class _RewardNeedsDims:
+    """The reward of a :meth:`Task.standard_view`: refused, naming the missing dims."""
+
+    def __init__(self, env_id: str, dropped: tuple[int, ...]) -> None:
+        self.env_id, self.dropped = env_id, tuple(dropped)
+
+    def __call__(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor) -> Any:
+        raise ValueError(
+            f"{self.env_id}'s known reward needs dims {list(self.dropped)} of the "
+            "observation torchrl_mbrl.envs.make_env returns, which gymnasium's standard "
+            f"observation drops: use get_task({self.env_id!r}) on make_env's observations "
+            "(or learn the reward)."
+        )
+
+
 _REGISTRY: dict[str, Task] = {}
 
 
@@ -210,6 +309,37 @@ def find_task(env_id: str) -> Task | None:
     """
     _load_builtin_tasks()
     return _REGISTRY.get(env_id)
+
+
+def task_for_observation(env_id: str, obs_dim: int) -> Task | None:
+    """The registered Task of ``env_id`` for an observation of ``obs_dim`` dims, or ``None``.
+
+    The registered :class:`Task` where ``obs_dim`` is its (:func:`make_env`) observation's,
+    its :meth:`Task.standard_view` where ``obs_dim`` is the standard observation's
+    (``gymnasium.make(env_id)``), ``None`` for an unknown id.
+
+    Raises:
+        ValueError: for a registered id and an ``obs_dim`` that fits neither observation.
+
+    Examples:
+        >>> task_for_observation("HalfCheetah-v5", 17).observation
+        'standard'
+        >>> task_for_observation("HalfCheetah-v5", 18).observation
+        'make_env'
+    """
+    task = find_task(env_id)
+    if task is None:
+        return None
+    if int(obs_dim) == task.obs_dim:
+        return task
+    if int(obs_dim) == task.standard_obs_dim:
+        return task.standard_view()
+    sizes = sorted({task.obs_dim, task.standard_obs_dim})
+    raise ValueError(
+        f"the registered Task of {env_id} expects {' or '.join(map(str, sizes))} observation "
+        f"dims, the env has {int(obs_dim)}. Build the env with gymnasium.make({env_id!r}) or "
+        f"torchrl_mbrl.envs.make_env({env_id!r})."
+    )
 
 
 def list_tasks() -> list[str]:

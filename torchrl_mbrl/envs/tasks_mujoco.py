@@ -11,7 +11,10 @@ What the observations carry:
 - ``HalfCheetah-v5``, ``Hopper-v5``, ``Walker2d-v5``: the forward reward is
   ``(x_after - x_before) / dt``, and the default observation drops ``x``, so these Tasks set
   ``exclude_current_positions_from_observation=False``; ``obs[..., 0]`` is then the root
-  ``x`` and every other index moves up by one against the gymnasium docs.
+  ``x`` and every other index moves up by one against the gymnasium docs. Their
+  :meth:`~torchrl_mbrl.envs.Task.standard_view` is the task over gymnasium's standard
+  observation (``x`` dropped): its termination holds, its reward cannot be computed. MBPO,
+  which learns the reward, uses it, so that its policy sees what SB3's SAC sees.
 - ``InvertedDoublePendulum-v5``: the tip height/offset is forward kinematics of the cart
   ``x`` and the link angles' ``sin``/``cos``, all in the default observation. Two things
   keep this Task from matching the env to the last digit, and no constructor argument
@@ -65,6 +68,11 @@ from torchrl_mbrl.envs.tasks import Task, register_task
 __all__ = ["MUJOCO_TASK_IDS"]
 
 _KEEP_X = {"exclude_current_positions_from_observation": False}
+
+
+def _without_x(obs_dim: int) -> tuple[int, ...]:
+    # the standard observation is the make_env one without its root x (index 0)
+    return tuple(range(1, obs_dim))
 
 
 def _sq_sum(action: torch.Tensor) -> torch.Tensor:
@@ -260,6 +268,7 @@ _TASKS = [
         angle_dims=(2,),
         make_kwargs=dict(_KEEP_X),
         model_input_exclude_dims=(0,),
+        standard_obs_dims=_without_x(18),
         notes="make_env keeps the root x (exclude_current_positions_from_observation=False): "
         "obs[0] is x, obs[1] z, obs[2] the root pitch (an angle dim: the cheetah can flip).",
         max_episode_steps=1000,
@@ -272,6 +281,7 @@ _TASKS = [
         termination_fn=_hopper_termination,
         make_kwargs=dict(_KEEP_X),
         model_input_exclude_dims=(0,),
+        standard_obs_dims=_without_x(12),
         notes="make_env keeps the root x (exclude_current_positions_from_observation=False): "
         "obs[0] is x, obs[1] z, obs[2] pitch. The env's |qvel| < 100 health check uses "
         "unclipped velocities the observation clips to [-10, 10]; the Task checks the "
@@ -286,6 +296,7 @@ _TASKS = [
         termination_fn=_walker2d_termination,
         make_kwargs=dict(_KEEP_X),
         model_input_exclude_dims=(0,),
+        standard_obs_dims=_without_x(18),
         notes="make_env keeps the root x (exclude_current_positions_from_observation=False): "
         "obs[0] is x, obs[1] z, obs[2] pitch. No angle dims: pitch and joints never wrap "
         "before termination.",

@@ -90,18 +90,23 @@ def _register_robotics() -> None:
         _ROBOTICS_REGISTERED = True
 
 
-def make_env(env_id: str, seed: int | None = None, **kwargs: Any) -> gym.Env:
+def make_env(
+    env_id: str, seed: int | None = None, *, task_kwargs: bool = True, **kwargs: Any
+) -> gym.Env:
     """``gymnasium.make(env_id)`` plus the shared wrappers.
 
     - the registered :class:`~torchrl_mbrl.envs.Task`'s ``make_kwargs`` are passed to
       ``gymnasium.make`` (so that the observation carries what the known reward needs);
-      ``kwargs`` override them;
+      ``kwargs`` override them. ``task_kwargs=False`` leaves them out: the env then has
+      gymnasium's standard observation (what MBPO's policy sees; see
+      :meth:`~torchrl_mbrl.envs.Task.standard_view`);
     - goal envs (``Dict`` observations) are flattened by :class:`FlattenGoalObservation`;
     - with ``seed``, the first reset and the action space are seeded.
 
     Args:
         env_id (str): a gymnasium id (Gymnasium-Robotics ids are registered on demand).
         seed (int, optional): seed of the first reset.
+        task_kwargs (bool): pass the registered task's ``make_kwargs`` (default ``True``).
         **kwargs: passed to ``gymnasium.make``.
 
     Examples:
@@ -116,7 +121,7 @@ def make_env(env_id: str, seed: int | None = None, **kwargs: Any) -> gym.Env:
     if env_id.startswith(("Fetch", "PointMaze", "AntMaze", "Hand", "Adroit", "FrankaKitchen")):
         _register_robotics()
     task = find_task(env_id)
-    make_kwargs = dict(task.make_kwargs) if task is not None else {}
+    make_kwargs = dict(task.make_kwargs) if task is not None and task_kwargs else {}
     make_kwargs.update(kwargs)
     env = gym.make(env_id, **make_kwargs)
     space = env.observation_space

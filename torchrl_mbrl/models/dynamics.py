@@ -625,7 +625,8 @@ class DynamicsModel(nn.Module):
         if task is None and env_id is not None:
             raise ValueError(
                 f"{str(path)!r} is a model of task {env_id!r}: pass "
-                f"task=torchrl_mbrl.envs.get_task({env_id!r}) to DynamicsModel.load."
+                f"task=torchrl_mbrl.envs.get_task({env_id!r}) to DynamicsModel.load (its "
+                "standard_view() for a model of gymnasium's standard observation)."
             )
         if task is not None and env_id is not None and task.env_id != env_id:
             raise ValueError(f"the model was saved for task {env_id!r}, got task {task.env_id!r}.")

@@ -53,6 +53,11 @@ class SACOptions(Config):
         False, help="HerReplayBuffer ('future' goals) for the real data (needs MultiInputPolicy)"
     )
     her_goals: int = option(4, help="HER: relabelled goals per real transition")
+    fused_update: bool = option(
+        True,
+        help="run SAC's update fused (sb3_mbrl.sac_update.FusedSACUpdate: SB3's math in fewer "
+        "passes; gSDE and feature extractors with parameters use SB3's step)",
+    )
 
     def sac_kwargs(self) -> dict[str, Any]:
         """Keyword arguments of ``SAC.__init__`` (``policy_kwargs`` only with ``net_arch``,
@@ -93,7 +98,8 @@ class MBPOConfig(Config):
     - ``InvertedPendulum-v5``: the MBPO paper's InvertedPendulum configuration with [64, 64]
       SAC nets and a 3 x 200 ensemble capped at 50 epochs per fit;
     - ``Hopper-v5``: the MBPO authors' Hopper configuration (schedule ``(20, 150, 1, 15)``,
-      5,000 exploration steps) with 20,000 branches per refit and a 50-epoch cap (CPU budget);
+      100,000 branches per refit, 5,000 exploration steps, fits to early stopping with
+      patience 5);
     - ``FetchReach-v4``: ``MultiInputPolicy`` + HER, 1-step branches.
 
     Examples:
@@ -182,14 +188,14 @@ class MBPOConfig(Config):
             "target_entropy": -0.05, "net_arch": (64, 64), "hidden_sizes": (200, 200, 200),
             "max_epochs": 50,
         },
-        # The MBPO authors' Hopper config (rollout schedule [20, 150, 1, 15], 20 updates per
-        # step, 5,000 random steps, 125 epochs of 1,000 steps) with 20,000 branches per refit
-        # (paper 100,000) and a 50-epoch cap per fit to fit a CPU. Measured so far only with
-        # the schedule (20, 100, 1, 15): evaluation return 558 at 9,000 env steps, PARTIAL
-        # (stopped at 16,000), examples/benchmarks/results/mbpo_hopper.md (2026-12-14).
+        # The MBPO authors' Hopper config (jannerm/mbpo examples/config/hopper/0.py and the
+        # base config): rollout schedule [20, 150, 1, 15], 20 updates per step, 100,000
+        # branches per refit every 250 steps, 1 epoch of branches retained, real ratio 0.05,
+        # 5,000 random steps, 125 epochs of 1,000 steps, a 7 x 4 x 200 ensemble (5 elites)
+        # trained to early stopping (no epoch cap) with the authors' patience of 5 epochs.
         "Hopper-v5": {
-            "steps": 125_000, "learning_starts": 5000, "rollout_batch_size": 20_000,
-            "max_epochs": 50, "small_data_scaling": False,
+            "steps": 125_000, "learning_starts": 5000, "rollout_batch_size": 100_000,
+            "patience": 5, "small_data_scaling": False,
         },
         # MultiInputPolicy + HER (4 'future' goals), gamma 0.95, 500 random steps, 10 updates
         # per step, 1-step branches, 20,000 per 250 steps, 3 x 200 ensemble capped at 50

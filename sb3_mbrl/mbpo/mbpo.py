@@ -15,9 +15,7 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
-from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.sac.policies import SACPolicy
-from torch.nn import functional as F
 
 from sb3_mbrl.buffers import MixedReplayBuffer, ModelPool, num_real, real_transitions
 from sb3_mbrl.mbpo.config import MBPOConfig, resolve_config, stream_seeds
@@ -30,6 +28,7 @@ from sb3_mbrl.mbpo.obs_layout import ObsLayout
 from sb3_mbrl.mbpo.persistence import PersistenceMixin
 from sb3_mbrl.mbpo.resume import ResumeStateMixin
 from sb3_mbrl.mbpo.schedule import ScheduleMixin
+from sb3_mbrl.sac_update import EagerSACUpdate, FusedSACUpdate
 from torchrl_mbrl.envs.tasks import Task
 from torchrl_mbrl.models.branches import Termination
 from torchrl_mbrl.runs.run_dir import RunDirMixin
@@ -465,74 +464,27 @@ class MBPO(
         self, gradient_steps: int, batch_size: int, buffer: ReplayBuffer | MixedReplayBuffer
     ) -> None:
         # SAC's update (stable-baselines3 2.9's SAC.train: the same math, order and draws) on
-        # minibatches of `buffer`
+        # minibatches of `buffer`: fused where it applies, else as SB3 writes it
         self.policy.set_training_mode(True)
         optimizers = [self.actor.optimizer, self.critic.optimizer]
         if self.ent_coef_optimizer is not None:
             optimizers.append(self.ent_coef_optimizer)
         self._update_learning_rate(optimizers)
-        ent_coef_losses: list[float] = []
-        ent_coefs: list[float] = []
-        actor_losses: list[float] = []
-        critic_losses: list[float] = []
-        for step in range(gradient_steps):
-            batch = buffer.sample(batch_size, env=self._vec_normalize_env)
-            # n-step rows discount by gamma ** n (fewer where the episode ended first)
-            discounts = self.gamma if batch.discounts is None else batch.discounts
-            if self.use_sde:  # log_std may have changed since the last step
-                self.actor.reset_noise()
-            actions_pi, log_prob = self.actor.action_log_prob(batch.observations)
-            log_prob = log_prob.reshape(-1, 1)
-            # the entropy coefficient (alpha): learned on log(alpha), detached elsewhere
-            ent_coef_loss = None
-            if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
-                ent_coef = th.exp(self.log_ent_coef.detach())
-                assert isinstance(self.target_entropy, float)
-                ent_coef_loss = -(
-                    self.log_ent_coef * (log_prob + self.target_entropy).detach()
-                ).mean()
-                ent_coef_losses.append(ent_coef_loss.item())
-            else:
-                ent_coef = self.ent_coef_tensor
-            ent_coefs.append(ent_coef.item())
-            if ent_coef_loss is not None and self.ent_coef_optimizer is not None:
-                self.ent_coef_optimizer.zero_grad()
-                ent_coef_loss.backward()
-                self.ent_coef_optimizer.step()
-            # the soft TD target: min over the target critics, minus alpha * log pi
-            with th.no_grad():
-                next_actions, next_log_prob = self.actor.action_log_prob(batch.next_observations)
-                next_q = th.cat(self.critic_target(batch.next_observations, next_actions), dim=1)
-                next_q, _ = th.min(next_q, dim=1, keepdim=True)
-                next_q = next_q - ent_coef * next_log_prob.reshape(-1, 1)
-                target_q = batch.rewards + (1 - batch.dones) * discounts * next_q
-            # the critics' regression on the buffer's actions
-            current_q = self.critic(batch.observations, batch.actions)
-            critic_loss = 0.5 * sum(F.mse_loss(q, target_q) for q in current_q)
-            assert isinstance(critic_loss, th.Tensor)
-            critic_losses.append(critic_loss.item())
-            self.critic.optimizer.zero_grad()
-            critic_loss.backward()
-            self.critic.optimizer.step()
-            # the actor: alpha * log pi - min_i Q_i at its own (reparametrised) actions
-            q_pi = th.cat(self.critic(batch.observations, actions_pi), dim=1)
-            min_q_pi, _ = th.min(q_pi, dim=1, keepdim=True)
-            actor_loss = (ent_coef * log_prob - min_q_pi).mean()
-            actor_losses.append(actor_loss.item())
-            self.actor.optimizer.zero_grad()
-            actor_loss.backward()
-            self.actor.optimizer.step()
-            if step % self.target_update_interval == 0:
-                polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
-                # running statistics are copied, not averaged (SB3 issue 996)
-                polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
+        env = self._vec_normalize_env
+        logs = self._sac_update().run(lambda: buffer.sample(batch_size, env=env), gradient_steps)
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        self.logger.record("train/ent_coef", np.mean(ent_coefs))
-        self.logger.record("train/actor_loss", np.mean(actor_losses))
-        self.logger.record("train/critic_loss", np.mean(critic_losses))
-        if ent_coef_losses:
-            self.logger.record("train/ent_coef_loss", np.mean(ent_coef_losses))
+        for key, value in logs.items():
+            self.logger.record(f"train/{key}", value)
+
+    def _sac_update(self) -> FusedSACUpdate | EagerSACUpdate:
+        """SAC's step: fused (``config.sac.fused_update``) where it applies, else SB3's."""
+        fused = self.config.sac.fused_update and FusedSACUpdate.unsupported(self) is None
+        cls = FusedSACUpdate if fused else EagerSACUpdate
+        update = self.__dict__.get("_sac_step")
+        if type(update) is not cls or update.model is not self:
+            update = self._sac_step = cls(self)
+        return update
 
     def train_dynamics_model(self) -> Any:
         """

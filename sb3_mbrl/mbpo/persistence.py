@@ -339,6 +339,7 @@ class PersistenceMixin:
             "out_dir",
             "_eval_env",
             "_session_start",
+            "_sac_step",
             "config",  # saved as plain data (CONFIG_KEY), see save
         ]
 

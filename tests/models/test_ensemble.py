@@ -252,6 +252,42 @@ class TestEnsembleTrainer:
         assert (final <= scores.min(0).values / 0.99 + 1e-6).all()
         assert (final < scores[-1] + 1e-6).all()
 
+    def test_warm_refit_with_step_checks_costs_less_and_fits_as_well(self) -> None:
+        # a warm refit on many rows: holdout checks every few minibatches stop it after
+        # `patience` checks without improvement, not `patience` full epochs, at the same NLL
+        x, y = _toy(30000, seed=7)  # 24,000 training rows: 94 minibatches per epoch
+        test_x, test_y = _toy(4000, seed=8)
+        cold = GaussianEnsemble(1, 1, num_members=3, hidden_sizes=(32, 32), seed=0)
+        cold_report = EnsembleTrainer(cold, seed=0).fit(x[:29000], y[:29000])
+        state = {k: v.clone() for k, v in cold.state_dict().items()}
+
+        def warm(**kwargs: object) -> tuple[float, int]:
+            model = GaussianEnsemble(1, 1, num_members=3, hidden_sizes=(32, 32), seed=0)
+            model.load_state_dict(state)
+            trainer = EnsembleTrainer(model, seed=1, **kwargs)
+            report = trainer.fit(x, y)
+            nll = trainer.evaluate(test_x, test_y)[0][report.elites].mean()
+            return float(nll), report.grad_steps
+
+        per_epoch_nll, per_epoch_steps = warm()
+        step_nll, step_steps = warm(eval_every=5)
+        cold_nll = float(EnsembleTrainer(cold, seed=0).evaluate(test_x, test_y)[0][
+            cold_report.elites].mean())  # fmt: skip
+        assert per_epoch_steps >= 10 * 94  # patience: 10 epochs
+        assert step_steps <= per_epoch_steps / 3
+        assert step_nll <= cold_nll + 0.02 * abs(cold_nll)
+        assert abs(step_nll - per_epoch_nll) <= 0.02 * abs(per_epoch_nll)
+
+    def test_eval_every_checks_and_history(self) -> None:
+        x, y = _toy(2000, seed=9)  # 1600 training rows: 7 minibatches per epoch
+        model = GaussianEnsemble(1, 1, num_members=2, hidden_sizes=(8,), seed=0)
+        report = EnsembleTrainer(model, eval_every=3, max_epochs=2, min_steps=0, seed=0).fit(x, y)
+        # checks after minibatches 3 and 6 and at each epoch's end (7)
+        assert [h["steps"] for h in report.history] == [3, 6, 7, 10, 13, 14]
+        assert report.history[-1]["epoch"] == 2.0
+        with pytest.raises(ValueError, match="eval_every"):
+            EnsembleTrainer(model, eval_every=0)
+
     def test_bootstrap_switch(self) -> None:
         model = GaussianEnsemble(1, 1, num_members=3, hidden_sizes=(4,), seed=0)
         boot = EnsembleTrainer(model, seed=0).bootstrap_indices(100)

@@ -16,7 +16,8 @@ class EnsembleConfig(Config):
 
     The defaults are the PETS and MBPO papers' (both: 7 members, 5 elites, 4 x 200 hidden
     layers); ``DynamicsModel``'s own defaults read them from here. Flags: ``--ensemble-size``,
-    ``--elites``, ``--hidden``, ``--max-epochs``, ``--patience``, ``--holdout-ratio``.
+    ``--elites``, ``--hidden``, ``--max-epochs``, ``--patience``, ``--holdout-ratio``,
+    ``--eval-every``.
 
     Examples:
         >>> cfg = EnsembleConfig().replace(num_members=3, max_epochs=5)
@@ -43,6 +44,11 @@ class EnsembleConfig(Config):
     holdout_ratio: float | None = option(
         None, help="share of the data held out for early stopping and elites (None: default)"
     )
+    eval_every: int | None = option(
+        None,
+        help="check the holdout every this many optimiser steps, patience counted in checks "
+        "(None: once per epoch)",
+    )
     trainer_kwargs: dict[str, Any] = option(
         default_factory=dict, cli=False,
         help="any other EnsembleTrainer keyword (lr, batch_size, min_steps, ...)",
@@ -52,7 +58,7 @@ class EnsembleConfig(Config):
         """Keyword arguments of :class:`~torchrl_mbrl.models.DynamicsModel` (``num_members``,
         ``num_elites``, ``hidden_sizes``, ``trainer_kwargs``)."""
         trainer = dict(self.trainer_kwargs)
-        for name in ("max_epochs", "patience", "holdout_ratio"):
+        for name in ("max_epochs", "patience", "holdout_ratio", "eval_every"):
             if getattr(self, name) is not None:
                 trainer[name] = getattr(self, name)
         return {

@@ -45,7 +45,7 @@ class FitReport:
         member_holdout_mse (list[float]): per member.
         num_train (int): training rows; num_holdout (int): holdout rows.
         grad_steps (int): optimiser steps taken.
-        history (list[dict]): per-epoch ``{"epoch", "train_loss", "holdout_score",
+        history (list[dict]): per holdout check ``{"epoch", "steps", "train_loss", "holdout_score",
             "member_holdout_score"}`` (the holdout metric, averaged over / per member).
         extra (dict): anything else (e.g. calibration filled in by
             :class:`~torchrl_mbrl.models.DynamicsModel`).
@@ -126,6 +126,11 @@ class EnsembleTrainer:
         min_rel_improvement (float): relative holdout improvement that counts (default 0.01).
         min_steps (int): optimiser steps to take before stopping is allowed (default 200), so
             that tiny datasets still train.
+        eval_every (int, optional): check the holdout every this many optimiser steps (and at
+            the end of each epoch), and count ``patience`` in checks (default ``None``: once
+            per epoch, ``patience`` in epochs; an interval above one epoch is one epoch). On large datasets a warm refit then stops after ``patience *
+            eval_every`` steps without improvement instead of ``patience`` full epochs: its
+            cost follows what the new data changes, not the dataset's size.
         holdout_metric (str): ``"nll"`` (default) or ``"mse"`` for early stopping and elites;
             deterministic ensembles always use ``"mse"``.
         seed (int, optional): seeds the split, bootstrap and minibatch order.
@@ -154,6 +159,7 @@ class EnsembleTrainer:
         min_rel_improvement: float = 0.01,
         min_steps: int = 200,
         holdout_metric: str = "nll",
+        eval_every: int | None = None,
         seed: int | None = None,
         device: torch.device | str | None = None,
     ) -> None:
@@ -173,6 +179,9 @@ class EnsembleTrainer:
         self.patience = int(patience)
         self.min_rel_improvement = float(min_rel_improvement)
         self.min_steps = int(min_steps)
+        if eval_every is not None and int(eval_every) < 1:
+            raise ValueError(f"eval_every must be a positive integer or None, got {eval_every}.")
+        self.eval_every = None if eval_every is None else int(eval_every)
         self.holdout_metric = "mse" if model.deterministic else holdout_metric
         self.generator = torch.Generator()
         self.generator.manual_seed(
@@ -309,21 +318,11 @@ class EnsembleTrainer:
 
             epoch_iter = tqdm(epoch_iter, desc="ensemble fit", leave=False)
         self.model.train()
-        for _ in epoch_iter:
-            order = torch.argsort(torch.rand(E, num_train, generator=g), dim=1).to(dev)
-            idx_all = torch.gather(boot, 1, order)
-            running = 0.0
-            nb = 0
-            for start in range(0, num_train, batch_size):
-                idx = idx_all[:, start : start + batch_size]
-                loss = self.loss(train_x[idx], train_y[idx])
-                self.optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                self.optimizer.step()
-                running += float(loss.detach())
-                nb += 1
-            steps += nb
-            epochs += 1
+        running, nb = 0.0, 0
+
+        def check(epoch: float) -> bool:
+            # score the holdout, snapshot improved members; True when it is time to stop
+            nonlocal best, epochs_since, running, nb
             current = score()
             improved = (best - current) / best.abs().clamp_min(1e-8) > self.min_rel_improvement
             if improved.any():
@@ -334,7 +333,8 @@ class EnsembleTrainer:
                 epochs_since += 1
             history.append(
                 {
-                    "epoch": float(epochs),
+                    "epoch": float(epoch),
+                    "steps": float(steps),
                     "train_loss": running / max(nb, 1),
                     "holdout_score": float(current.mean()),
                     "member_holdout_score": current.tolist(),
@@ -344,7 +344,31 @@ class EnsembleTrainer:
                 epoch_iter.set_postfix(
                     loss=f"{running / max(nb, 1):.3f}", holdout=f"{float(current.mean()):.3f}"
                 )
-            if epochs_since >= self.patience and steps >= self.min_steps:
+            running, nb = 0.0, 0
+            return epochs_since >= self.patience and steps >= self.min_steps
+
+        # holdout checks every `every` minibatches and at the end of each epoch
+        per_epoch = -(-num_train // batch_size)
+        every = per_epoch if self.eval_every is None else min(self.eval_every, per_epoch)
+        stop = False
+        for _ in epoch_iter:
+            order = torch.argsort(torch.rand(E, num_train, generator=g), dim=1).to(dev)
+            idx_all = torch.gather(boot, 1, order)
+            for i, start in enumerate(range(0, num_train, batch_size)):
+                idx = idx_all[:, start : start + batch_size]
+                loss = self.loss(train_x[idx], train_y[idx])
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                self.optimizer.step()
+                running += float(loss.detach())
+                nb += 1
+                steps += 1
+                if (i + 1) % every == 0 or i == per_epoch - 1:
+                    stop = check(epochs + (i + 1) / per_epoch)
+                    if stop:
+                        break
+            epochs += 1
+            if stop:
                 break
         self._restore_members(best_state)
         self.model.eval()

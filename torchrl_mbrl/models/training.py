@@ -128,9 +128,10 @@ class EnsembleTrainer:
             that tiny datasets still train.
         eval_every (int, optional): check the holdout every this many optimiser steps (and at
             the end of each epoch), and count ``patience`` in checks (default ``None``: once
-            per epoch, ``patience`` in epochs; an interval above one epoch is one epoch). On large datasets a warm refit then stops after ``patience *
-            eval_every`` steps without improvement instead of ``patience`` full epochs: its
-            cost follows what the new data changes, not the dataset's size.
+            per epoch, ``patience`` in epochs; an interval above one epoch is one epoch). On
+            large datasets a warm refit then stops after ``patience * eval_every`` steps
+            without improvement instead of ``patience`` full epochs: its cost follows what
+            the new data changes, not the dataset's size.
         holdout_metric (str): ``"nll"`` (default) or ``"mse"`` for early stopping and elites;
             deterministic ensembles always use ``"mse"``.
         seed (int, optional): seeds the split, bootstrap and minibatch order.

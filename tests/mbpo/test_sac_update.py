@@ -78,6 +78,12 @@ class TestSameMathAsSB3:
         _assert_same_parameters(reference, fused)
         assert "ent_coef_loss" not in logs and logs["ent_coef"] == pytest.approx(0.1)
 
+    def test_other_activation_three_layers(self) -> None:
+        reference, fused, _ = _both(
+            policy_kwargs=dict(net_arch=[16, 16, 16], activation_fn=th.nn.Tanh)
+        )
+        _assert_same_parameters(reference, fused)
+
     def test_optimizer_state_is_sb3s(self) -> None:
         # the fused kernels run on SB3's optimiser objects: their state carries over
         reference, fused, _ = _both(steps=5)

@@ -3,9 +3,9 @@
 Run:  python examples/mbpo_hopper.py [ENV_STEPS]      (hours on a CPU)
 The preset is the authors' Hopper config - rollout schedule ``(20, 150, 1, 15)`` (length 1
 until epoch 20, rising to 15 by epoch 150), 20 SAC updates per step, 100,000 branches per
-refit every 250 steps, 5,000 random steps, model fits to early stopping (patience 5). The
-policy sees Hopper's standard 11-dim observation, as SAC's does. The run directory is
-checkpointed every epoch: after a crash,
+refit every 250 steps, 5,000 random steps, model fits to early stopping (the holdout checked
+every 20 minibatches). The policy sees Hopper's standard 11-dim observation, as SAC's does.
+The run directory is checkpointed every epoch: after a crash,
 ``MBPO.load("runs/mbpo_hopper").learn()`` (or ``mbrl train mbpo --resume runs/mbpo_hopper``)
 continues it.
 """

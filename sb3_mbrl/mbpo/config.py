@@ -98,8 +98,8 @@ class MBPOConfig(Config):
     - ``InvertedPendulum-v5``: the MBPO paper's InvertedPendulum configuration with [64, 64]
       SAC nets and a 3 x 200 ensemble capped at 50 epochs per fit;
     - ``Hopper-v5``: the MBPO authors' Hopper configuration (schedule ``(20, 150, 1, 15)``,
-      100,000 branches per refit, 5,000 exploration steps, fits to early stopping with
-      patience 5);
+      100,000 branches per refit, 5,000 exploration steps, fits to early stopping, the
+      holdout checked every 20 minibatches);
     - ``FetchReach-v4``: ``MultiInputPolicy`` + HER, 1-step branches.
 
     Examples:
@@ -192,10 +192,15 @@ class MBPOConfig(Config):
         # base config): rollout schedule [20, 150, 1, 15], 20 updates per step, 100,000
         # branches per refit every 250 steps, 1 epoch of branches retained, real ratio 0.05,
         # 5,000 random steps, 125 epochs of 1,000 steps, a 7 x 4 x 200 ensemble (5 elites)
-        # trained to early stopping (no epoch cap) with the authors' patience of 5 epochs.
+        # trained to early stopping with no epoch cap of its own. The authors stop after 5
+        # epochs without a holdout improvement; here the holdout is checked every 20
+        # minibatches and a fit stops after 10 checks without one (eval_every): on 25,000
+        # Hopper rows a warm refit took 740 steps instead of 1,760 (per-epoch checks,
+        # patience 10) at a better test NLL (-5.046 vs -4.981; cold fit -4.961),
+        # examples/benchmarks/results/mbpo_cost.md.
         "Hopper-v5": {
             "steps": 125_000, "learning_starts": 5000, "rollout_batch_size": 100_000,
-            "patience": 5, "small_data_scaling": False,
+            "eval_every": 20, "small_data_scaling": False,
         },
         # MultiInputPolicy + HER (4 'future' goals), gamma 0.95, 500 random steps, 10 updates
         # per step, 1-step branches, 20,000 per 250 steps, 3 x 200 ensemble capped at 50

@@ -81,6 +81,25 @@ class TestPlannerAsPolicy:
 
 
 class TestPETS:
+    def test_construction_leaves_the_env_untouched(self):
+        # PETS reads the success flag from the first real step: building it neither resets
+        # nor steps the user's env, nor draws from its generators
+        env = gym.make("InvertedPendulum-v5")
+        env.reset(seed=3)
+        for _ in range(3):
+            env.step(np.full(1, 0.5, dtype=np.float32))
+        sim = env.unwrapped
+        qpos, qvel = sim.data.qpos.copy(), sim.data.qvel.copy()
+        rng = sim.np_random.bit_generator.state
+        space_rng = env.action_space.np_random.bit_generator.state
+        elapsed = env._elapsed_steps
+        PETS(env, seed=0, **TINY)
+        np.testing.assert_array_equal(sim.data.qpos, qpos)
+        np.testing.assert_array_equal(sim.data.qvel, qvel)
+        assert sim.np_random.bit_generator.state == rng
+        assert env.action_space.np_random.bit_generator.state == space_rng
+        assert env._elapsed_steps == elapsed
+
     def test_rows_run_directory_and_success_column(self, tmp_path):
         agent = PETS("mbrl/CartPoleSwingUp-v0", seed=0, max_episode_steps=8, out_dir=tmp_path,
                      **TINY)

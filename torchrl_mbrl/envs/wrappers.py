@@ -59,22 +59,41 @@ class FlattenGoalObservation(gym.ObservationWrapper):
 
 
 class SeedOnFirstReset(gym.Wrapper):
-    """Seed the env's first ``reset()`` (and its action space) with ``seed``.
+    """Seed the env's first ``reset()`` (and its action and observation spaces) with ``seed``.
 
     ``gymnasium`` seeds at ``reset(seed=...)``; torchrl and SB3 call ``reset()`` without
     one, so this makes ``make_env(id, seed=s)`` reproducible under either.
+
+    Args:
+        env (gym.Env): the env to seed.
+        seed (int): the seed.
+
+    Keyword Args:
+        lazy (bool): seed the spaces at the first reset too, so that wrapping leaves the env
+            and its generators untouched until then (default ``False``: the spaces now).
     """
 
-    def __init__(self, env: gym.Env, seed: int) -> None:
+    def __init__(self, env: gym.Env, seed: int, *, lazy: bool = False) -> None:
         super().__init__(env)
         self._pending_seed: int | None = int(seed)
-        self.env.action_space.seed(int(seed))
-        self.env.observation_space.seed(int(seed))
+        self._spaces_pending = bool(lazy)
+        if not lazy:
+            self._seed_spaces(int(seed))
+
+    def _seed_spaces(self, seed: int) -> None:
+        self.env.action_space.seed(seed)
+        self.env.observation_space.seed(seed)
+
+    def drop_pending_seed(self) -> None:
+        """Forget the seed not yet used (the env's generators were restored from a file)."""
+        self._pending_seed, self._spaces_pending = None, False
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         if seed is None and self._pending_seed is not None:
             seed = self._pending_seed
-        self._pending_seed = None
+            if self._spaces_pending:
+                self._seed_spaces(seed)
+        self._pending_seed, self._spaces_pending = None, False
         return self.env.reset(seed=seed, options=options)
 
 

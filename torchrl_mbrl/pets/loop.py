@@ -29,7 +29,7 @@ from tqdm.auto import tqdm
 
 from torchrl_mbrl._common.config import spawn_seeds
 from torchrl_mbrl._common.nonfinite import check_transition
-from torchrl_mbrl.envs import Task, get_task, make_env
+from torchrl_mbrl.envs import SeedOnFirstReset, Task, get_task, make_env
 from torchrl_mbrl.envs.model_env import ModelEnv
 from torchrl_mbrl.models import DynamicsModel
 from torchrl_mbrl.pets.config import SEED_STREAMS, PETSConfig
@@ -75,13 +75,16 @@ def _bounds(env: EnvBase) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 class _SuccessReader(default_info_dict_reader):
-    """Reads ``info["is_success"]`` (a Python or numpy bool) into the tensordict."""
+    """Reads ``info["is_success"]`` (a Python or numpy bool) into the tensordict; ``seen``
+    turns true at the first step whose info has it (False is filled in until then)."""
 
     def __init__(self) -> None:
         super().__init__(["is_success"], spec=[Categorical(2, shape=(), dtype=torch.bool)])
+        self.seen = False
 
     def __call__(self, info_dict: dict[str, Any], tensordict: TensorDictBase) -> TensorDictBase:
-        if "is_success" in info_dict:
+        if isinstance(info_dict, dict) and "is_success" in info_dict:
+            self.seen = True
             info_dict = {**info_dict, "is_success": np.asarray(bool(info_dict["is_success"]))}
         return super().__call__(info_dict, tensordict)
 
@@ -211,9 +214,10 @@ class PETS(PETSCheckpoint):
         if isinstance(env, str):
             env = GymWrapper(make_env(env, seed=seeds["env"]), device="cpu")
         elif isinstance(env, gym.Env):
-            env = GymWrapper(env, device="cpu")
+            # seeded at its first reset (the first episode): construction leaves it untouched
             if seeds["env"] is not None:
-                env.set_seed(seeds["env"])
+                env = SeedOnFirstReset(env, seeds["env"], lazy=True)
+            env = GymWrapper(env, device="cpu")
         elif not isinstance(env, EnvBase):
             raise TypeError(
                 "env must be an env id, a gymnasium.Env or a torchrl EnvBase; got "
@@ -235,8 +239,7 @@ class PETS(PETSCheckpoint):
                 f"task {task.env_id} has action_dim {task.action_dim}, the env "
                 f"{self.action_low.numel()}."
             )
-        self._has_success = False
-        self._maybe_read_success()
+        self._success_reader = self._read_success()
         self.max_episode_steps = cfg.max_episode_steps or self._env_time_limit() or 1000
         self.model = DynamicsModel(
             task.obs_dim, task.action_dim, task=task, device=self.device, seed=seeds["model"],
@@ -314,21 +317,18 @@ class PETS(PETSCheckpoint):
             inner = getattr(inner, "env", None)
         return self.task.max_episode_steps
 
-    def _maybe_read_success(self) -> None:
-        # Envs that report info["is_success"] (Fetch, the swing-up) get a "success" column.
-        inner = getattr(self.env, "_env", None)
-        if inner is None or not _is_gym_like(self.env):
-            return
-        try:
-            _, info = inner.reset()
-            if isinstance(info, dict) and "is_success" not in info:
-                # Fetch envs report it only after a step; every episode starts with a reset.
-                _, _, _, _, info = inner.step(inner.action_space.sample())
-        except Exception:  # pragma: no cover - env without a plain reset/step
-            return
-        if isinstance(info, dict) and "is_success" in info:
-            self.env.set_info_dict_reader(_SuccessReader())
-            self._has_success = True
+    def _read_success(self) -> _SuccessReader | None:
+        # Envs that report info["is_success"] (Fetch, the swing-up) get a "success" column,
+        # from the first real step that reports it: the env is not stepped here.
+        if getattr(self.env, "_env", None) is None or not _is_gym_like(self.env):
+            return None
+        reader = _SuccessReader()
+        self.env.set_info_dict_reader(reader)
+        return reader
+
+    @property
+    def _has_success(self) -> bool:
+        return self._success_reader is not None and self._success_reader.seen
 
     # -- data and model -----------------------------------------------------------------------
     def dataset(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

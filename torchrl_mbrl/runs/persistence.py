@@ -94,9 +94,20 @@ def gym_rng_state(env: gym.Env) -> dict[str, Any]:
 
 
 def set_gym_rng_state(env: gym.Env, state: Mapping[str, Any]) -> None:
-    """Restore :func:`gym_rng_state` into ``env``."""
+    """Restore :func:`gym_rng_state` into ``env``. A seed a
+    :class:`~torchrl_mbrl.envs.SeedOnFirstReset` in its wrappers still holds for the first
+    reset is dropped: the restored streams replace it."""
+    import gymnasium
+
+    from torchrl_mbrl.envs.wrappers import SeedOnFirstReset
+
     env.unwrapped.np_random.bit_generator.state = state["np_random"]
     env.action_space.np_random.bit_generator.state = state["action_space"]
+    inner: Any = env
+    while isinstance(inner, gymnasium.Wrapper):
+        if isinstance(inner, SeedOnFirstReset):
+            inner.drop_pending_seed()
+        inner = inner.env
 
 
 def module_state(module: torch.nn.Module) -> dict[str, torch.Tensor]:

@@ -11,6 +11,7 @@ of a run; :class:`~torchrl_mbrl.pets.persistence.PETSCheckpoint` saves and loads
 from __future__ import annotations
 
 import dataclasses
+import logging
 import os
 import time
 from collections.abc import Callable, Mapping
@@ -37,6 +38,7 @@ from torchrl_mbrl.pets.episode_lenses import episode_lenses, evaluate_plans
 from torchrl_mbrl.pets.persistence import PETSCheckpoint
 from torchrl_mbrl.pets.terminal_value import ValueLearner, make_value_learner
 from torchrl_mbrl.planners import PETSPlanner, PlanEvaluation
+from torchrl_mbrl.planners.config import native_bf16
 
 __all__ = ["PETS"]
 
@@ -73,6 +75,8 @@ def _bounds(env: EnvBase) -> tuple[torch.Tensor, torch.Tensor]:
         raise ValueError(f"PETS needs finite action bounds, got low={low}, high={high}.")
     return low, high
 
+
+_LOG = logging.getLogger(__name__)
 
 class _SuccessReader(default_info_dict_reader):
     """Reads ``info["is_success"]`` (a Python or numpy bool) into the tensordict; ``seen``
@@ -245,7 +249,8 @@ class PETS(PETSCheckpoint):
             task.obs_dim, task.action_dim, task=task, device=self.device, seed=seeds["model"],
             **cfg.model.model_kwargs(),
         )
-        planner_kwargs = cfg.planner.planner_kwargs()
+        cfg = self.config = self._resolve_precision(cfg)
+        planner_kwargs = cfg.planner.planner_kwargs(self.device)
         self.model_env = ModelEnv(
             self.model, task, action_low=self.action_low, action_high=self.action_high,
             propagation=cfg.planner.propagation, device=self.device, seed=seeds["model_env"],
@@ -316,6 +321,21 @@ class PETS(PETSCheckpoint):
                 return int(inner._max_episode_steps)
             inner = getattr(inner, "env", None)
         return self.task.max_episode_steps
+
+    def _resolve_precision(self, cfg: PETSConfig) -> PETSConfig:
+        # "auto" becomes the precision chosen for this device (config.json records it); a bf16
+        # request on a device without native bf16 runs, with a warning that it is emulated
+        chosen = cfg.planner.resolved_precision(self.device)
+        if chosen == "bf16" and not native_bf16(self.device):
+            _LOG.warning(
+                "planning in bf16 on %s, which has no native bf16 matmuls (no avx512_bf16/amx "
+                "flag): emulated, far slower than fp32. Use precision='fp32' or 'auto'.",
+                self.device,
+            )
+        if cfg.planner.precision == "auto":
+            _LOG.info("precision auto: planning in %s on %s", chosen, self.device)
+            cfg = cfg.replace(planner=cfg.planner.replace(precision=chosen, bf16=False))
+        return cfg
 
     def _read_success(self) -> _SuccessReader | None:
         # Envs that report info["is_success"] (Fetch, the swing-up) get a "success" column,

@@ -9,7 +9,44 @@ import torch
 
 from torchrl_mbrl._common.config import Config, option
 
-__all__ = ["PlannerConfig"]
+__all__ = ["PlannerConfig", "native_bf16"]
+
+_CPU_BF16_FLAGS = ("avx512_bf16", "amx_bf16")
+
+
+def native_bf16(device: torch.device | str = "cpu", cpuinfo: str | None = None) -> bool:
+    """Whether ``device`` multiplies bfloat16 matrices natively: a CUDA device that supports
+    bf16, or a CPU whose flags list ``avx512_bf16`` or ``amx_bf16`` (elsewhere bf16 matmuls
+    are emulated, ~25x slower than fp32 on an AVX2-only CPU).
+
+    Args:
+        device: the device the planner runs on.
+        cpuinfo (str, optional): the text of ``/proc/cpuinfo`` (default: read it; a machine
+            without it counts as not native).
+
+    Examples:
+        >>> native_bf16("cpu", cpuinfo="flags : fpu avx2 fma")
+        False
+        >>> native_bf16("cpu", cpuinfo="flags : fpu avx2 avx512f avx512_bf16")
+        True
+    """
+    device = torch.device(device)
+    if device.type == "cuda":
+        return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
+    if device.type != "cpu":
+        return False
+    if cpuinfo is None:
+        try:
+            with open("/proc/cpuinfo") as f:
+                cpuinfo = f.read()
+        except OSError:
+            return False
+    flags = set()
+    for line in cpuinfo.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() == "flags":
+            flags.update(value.split())
+    return any(flag in flags for flag in _CPU_BF16_FLAGS)
 
 
 @dataclasses.dataclass
@@ -21,7 +58,7 @@ class PlannerConfig(Config):
     ``PETSPlanner``, ``CEMOptimizer``, ``ICEMOptimizer`` and ``make_optimizer`` read their
     keyword defaults from here. CLI flags: ``--horizon``, ``--iters``, ``--candidates``,
     ``--top-candidates``, ``--particles``, ``--propagation``, ``--objective``, ``--optimizer``,
-    ``--bf16``, ...
+    ``--precision``, ...
 
     Examples:
         >>> cfg = PlannerConfig().replace(num_candidates=20, top_k=4, bf16=True)
@@ -71,15 +108,33 @@ class PlannerConfig(Config):
         0.3, help="iCEM: fraction of the top candidates carried into the next population"
     )
     warm_start: bool = option(True, help="start each action's search from the previous plan")
-    bf16: bool = option(False, help="plan under bfloat16 (the ensemble's matmuls)")
+    precision: Literal["fp32", "bf16", "auto"] = option(
+        "fp32",
+        help="compute precision of the ensemble's matmuls while planning; auto: bf16 where the "
+        "device has native bf16 (AVX512-BF16/AMX CPUs, CUDA), fp32 elsewhere (PETS writes the "
+        "choice into config.json)",
+    )
+    bf16: bool = option(False, help="same as --precision bf16 (kept for older configs)")
     planner_on_nonfinite: Literal["raise", "previous_plan"] = option(
         "raise", help="when every candidate scores NaN/inf: raise, or execute the previous plan"
     )
 
-    def planner_kwargs(self) -> dict[str, Any]:
-        """Keyword arguments of :class:`~torchrl_mbrl.planners.PETSPlanner` (``bf16`` becomes
-        ``autocast_dtype``, ``planner_on_nonfinite`` its ``on_nonfinite``)."""
+    def resolved_precision(self, device: torch.device | str = "cpu") -> str:
+        """``"fp32"`` or ``"bf16"``: :attr:`precision` (or the older :attr:`bf16`), with
+        ``"auto"`` decided by :func:`native_bf16` on ``device``."""
+        if self.bf16 or self.precision == "bf16":
+            return "bf16"
+        if self.precision == "auto":
+            return "bf16" if native_bf16(device) else "fp32"
+        return "fp32"
+
+    def planner_kwargs(self, device: torch.device | str = "cpu") -> dict[str, Any]:
+        """Keyword arguments of :class:`~torchrl_mbrl.planners.PETSPlanner` (the precision
+        on ``device`` becomes ``autocast_dtype``, ``planner_on_nonfinite`` its
+        ``on_nonfinite``)."""
+        bf16 = self.resolved_precision(device) == "bf16"
         kwargs = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        kwargs["autocast_dtype"] = torch.bfloat16 if kwargs.pop("bf16") else None
+        del kwargs["bf16"], kwargs["precision"]
+        kwargs["autocast_dtype"] = torch.bfloat16 if bf16 else None
         kwargs["on_nonfinite"] = kwargs.pop("planner_on_nonfinite")
         return kwargs

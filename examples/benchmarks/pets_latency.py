@@ -66,6 +66,41 @@ def cpu_name() -> str:
     return platform.processor() or "unknown"
 
 
+def cpu_flags() -> str:
+    """The CPU flags that decide bf16 and the matmul kernels (avx2, avx512*, amx*)."""
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+    except OSError:
+        return "unknown"
+    for line in out.splitlines():
+        if line.startswith("Flags"):
+            flags = line.split(":", 1)[1].split()
+            keep = [f for f in flags if f.startswith(("avx2", "avx512", "amx"))]
+            return " ".join(keep) or "none of avx2/avx512/amx"
+    return "unknown"
+
+
+GEMM_OPS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::matmul",
+            "aten::_mkldnn_matmul", "aten::mkldnn_linear")  # fmt: skip
+
+
+def op_profile(fn: Callable[[], object]) -> tuple[float, str]:
+    """One call of ``fn`` under torch.profiler: the share of self CPU time in matrix
+    multiplies, and the five largest other ops with their shares."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        fn()
+    events = [e for e in prof.key_averages() if e.self_cpu_time_total > 0]
+    total = sum(e.self_cpu_time_total for e in events) or 1.0
+    gemm = sum(e.self_cpu_time_total for e in events if e.key in GEMM_OPS)
+    others = sorted((e for e in events if e.key not in GEMM_OPS),
+                    key=lambda e: -e.self_cpu_time_total)[:5]  # fmt: skip
+    top = ", ".join(f"{e.key.removeprefix('aten::')} {e.self_cpu_time_total / total:.0%}"
+                    for e in others)  # fmt: skip
+    return gemm / total, top
+
+
 def timed(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
     """(median wall s, median process-CPU s) over ``repeats`` calls after one warm-up."""
     fn()
@@ -245,7 +280,9 @@ def main() -> None:
                 try:
                     model.ensemble.forward = torch.compile(orig_forward, dynamic=False)
                 except Exception as err:  # pragma: no cover - depends on the toolchain
-                    results.append((variant, None, None, None, None, f"compile failed: {err}"))
+                    results.append(
+                        (variant, None, None, None, None, f"compile failed: {err}", None, "")
+                    )
                     continue
             planner = PETSPlanner(menv, seed=0, **settings, **kwargs)
             rows = rows_per_action
@@ -253,13 +290,15 @@ def main() -> None:
             wall, cpu = timed(lambda pl=planner: pl(td.clone()), args.repeats)
         except Exception as err:  # record, don't hide, a variant that fails
             results.append(
-                (variant, None, None, None, None, f"failed: {type(err).__name__}: {err}")
+                (variant, None, None, None, None, f"failed: {type(err).__name__}: {err}", None, "")
             )
             continue
         gflops, gflops_cpu = rows * frow / wall / 1e9, rows * frow / max(cpu, 1e-9) / 1e9
-        results.append((variant, wall, cpu, gflops, gflops_cpu, note))
+        share, top = op_profile(lambda pl=planner: pl(td.clone()))
+        results.append((variant, wall, cpu, gflops, gflops_cpu, note, share, top))
         print(f"{variant:12s} {wall:7.3f} s/action wall  {cpu:7.3f} s CPU  {gflops:6.1f} GFLOP/s "
-              f"{gflops_cpu:6.1f} GFLOP/CPU-s", flush=True)
+              f"{gflops_cpu:6.1f} GFLOP/CPU-s  GEMM {share:.0%} of self CPU time; then {top}",
+              flush=True)  # fmt: skip
     model.ensemble.forward = orig_forward
     load_after = os.getloadavg()
     lines = [
@@ -267,8 +306,8 @@ def main() -> None:
         "",
         f"- command: `{' '.join([os.path.basename(sys.executable), *sys.argv])}`",
         f"- date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC",
-        f"- machine: {cpu_name()}, {os.cpu_count()} logical CPUs, torch {torch.__version__}, "
-        f"{args.threads} torch threads",
+        f"- machine: {cpu_name()} (flags: {cpu_flags()}), {os.cpu_count()} logical CPUs, "
+        f"torch {torch.__version__}, {args.threads} torch threads",
         f"- load average before/after (1 min): {load_before[0]:.1f} / {load_after[0]:.1f} — "
         "the 2 cores were shared with other jobs, so wall times include their time slices; "
         "the CPU-time column is this process's own CPU time (all threads).",
@@ -283,16 +322,20 @@ def main() -> None:
         "|---|---|---|",
         *[f"| {k} | {w:.1f} | {c:.1f} |" for k, (w, c) in rates.items()],
         "",
-        "| variant | wall s/action | CPU s/action | GFLOP/s (wall) | GFLOP per CPU-s | note |",
-        "|---|---|---|---|---|---|",
+        "GEMM share: matrix multiplies' share of the self CPU time of one planned action under "
+        "torch.profiler; then the five largest other ops.",
+        "",
+        "| variant | wall s/action | CPU s/action | GFLOP/s (wall) | GFLOP per CPU-s | GEMM share "
+        "| largest other ops | note |",
+        "|---|---|---|---|---|---|---|---|",
     ]
-    for variant, wall, cpu, gflops, gflops_cpu, note in results:
+    for variant, wall, cpu, gflops, gflops_cpu, note, share, top in results:
         if wall is None:
-            lines.append(f"| {variant} | - | - | - | - | {note} |")
+            lines.append(f"| {variant} | - | - | - | - | - | - | {note} |")
         else:
             lines.append(
                 f"| {variant} | {wall:.3f} | {cpu:.3f} | {gflops:.1f} | {gflops_cpu:.1f} "
-                f"| {note} |"
+                f"| {share:.0%} | {top} | {note} |"
             )
     text = "\n".join(lines) + "\n"
     print(text)

@@ -32,9 +32,7 @@ import argparse
 import copy
 import datetime
 import os
-import platform
 import statistics
-import subprocess
 import sys
 import time
 from collections.abc import Callable
@@ -42,28 +40,8 @@ from functools import partial
 
 import torch
 
+from torchrl_mbrl._common.hardware import cpu_model, describe_flags
 from torchrl_mbrl.models import EnsembleTrainer, GaussianEnsemble
-
-
-def _cpu_name() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-        for line in out.splitlines():
-            if line.startswith("Model name"):
-                return line.split(":", 1)[1].strip()
-    except (OSError, subprocess.CalledProcessError):
-        pass
-    return platform.processor() or "unknown CPU"
-
-
-def _cpu_flags() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            flags = next(line for line in f if line.startswith("flags")).split()
-        keep = [f for f in flags if f.startswith(("amx", "avx512_bf16", "avx512f"))]
-        return " ".join(sorted(set(keep))) or "none of amx/avx512"
-    except (OSError, StopIteration):
-        return "unknown"
 
 
 def linear_macs(model: GaussianEnsemble) -> int:
@@ -260,7 +238,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{' '.join(['examples/benchmarks/ensemble_speed.py', *sys.argv[1:]])}`",
             "",
             f"Date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M UTC}. "
-            f"Machine: {_cpu_name()}, {os.cpu_count()} logical CPUs, flags: {_cpu_flags()}; "
+            f"Machine: {cpu_model()}, {os.cpu_count()} logical CPUs, flags: "
+            f"{describe_flags(('amx', 'avx512_bf16', 'avx512f'))}; "
             f"torch {torch.__version__}, {args.threads} thread(s). Load average at the end "
             f"(1/5/15 min): {load[0]:.1f}/{load[1]:.1f}/{load[2]:.1f}.",
             "",

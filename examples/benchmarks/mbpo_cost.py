@@ -32,7 +32,6 @@ import math
 import os
 import platform
 import statistics
-import subprocess
 import time
 from pathlib import Path
 from typing import Any
@@ -41,27 +40,19 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 
+from torchrl_mbrl._common.hardware import cpu_flags, cpu_model
+
 ENV_ID = "Hopper-v5"
 BATCH = 256
 
 
 def machine() -> dict[str, Any]:
     """``lscpu``'s model name and the flags that decide bf16, plus the load average."""
-    info: dict[str, Any] = {"platform": platform.platform(), "torch": th.__version__}
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-        for line in out.splitlines():
-            key, _, value = line.partition(":")
-            if key.strip() == "Model name":
-                info["cpu"] = value.strip()
-            if key.strip() == "Flags":
-                flags = value.split()
-                info["flags"] = [f for f in flags if f.startswith(("avx512", "amx", "avx2"))]
-    except (OSError, subprocess.CalledProcessError):
-        info["cpu"] = platform.processor()
-    info["loadavg"] = [round(x, 2) for x in os.getloadavg()]
-    info["cores"] = os.cpu_count()
-    return info
+    return {
+        "platform": platform.platform(), "torch": th.__version__, "cpu": cpu_model(),
+        "flags": sorted(f for f in cpu_flags() if f.startswith(("avx512", "amx", "avx2"))),
+        "loadavg": [round(x, 2) for x in os.getloadavg()], "cores": os.cpu_count(),
+    }  # fmt: skip
 
 
 def hopper_rows(n: int, seed: int) -> dict[str, np.ndarray]:
@@ -191,17 +182,21 @@ def bench_branches(device: str, branches: int) -> dict[str, float]:
 # --- the projection ------------------------------------------------------------------------
 def project(update_ms: float, refits: list[dict[str, float]], key: str,
             branch1_s: float, branch15_s: float) -> dict[str, float]:  # fmt: skip
-    """Hours of a Hopper 100k run at the authors' schedule from the measured components."""
-    steps, random_steps, every, updates = 100_000, 5000, 250, 20
+    """Hours of a Hopper 100k run at the ``Hopper-v5`` preset's schedule (the authors') from
+    the measured components."""
+    from sb3_mbrl.mbpo.config import MBPOConfig
+    from sb3_mbrl.mbpo.schedule import rollout_length
+
+    cfg = MBPOConfig.for_env(ENV_ID)
+    steps, random_steps = 100_000, cfg.sac.learning_starts
     xs = [r["rows"] for r in refits]
     ys = [r[key] for r in refits]
     refit_s = branch_s = 0.0
-    for at in range(random_steps, steps, every):
+    for at in range(random_steps, steps, cfg.model_train_freq):
         refit_s += float(np.interp(at, xs, ys, left=ys[0] * at / xs[0]))
-        epoch = at // 1000
-        length = int(np.clip(1 + (epoch - 20) * (15 - 1) / (150 - 20), 1, 15))
+        length = rollout_length(cfg.rollout_schedule, at // cfg.epoch_length)
         branch_s += branch1_s + (branch15_s - branch1_s) * (length - 1) / 14
-    update_h = (steps - random_steps) * updates * update_ms / 1e3 / 3600
+    update_h = (steps - random_steps) * cfg.sac.gradient_steps * update_ms / 1e3 / 3600
     return {"update_h": update_h, "refit_h": refit_s / 3600, "branch_h": branch_s / 3600,
             "total_h": update_h + (refit_s + branch_s) / 3600}  # fmt: skip
 

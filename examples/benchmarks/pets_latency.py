@@ -34,7 +34,6 @@ import datetime
 import itertools
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -45,6 +44,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.modules.planners import CEMPlanner
 
+from torchrl_mbrl._common.hardware import cpu_model, describe_flags
 from torchrl_mbrl.envs import get_task
 from torchrl_mbrl.envs.model_env import ModelEnv
 from torchrl_mbrl.models import DynamicsModel
@@ -53,31 +53,6 @@ from torchrl_mbrl.planners import PETSPlanner, PlannerConfig
 # The PETS paper's reference setting, as PlannerConfig declares it.
 REF = {k: v for k, v in PlannerConfig().planner_kwargs().items() if k in (
     "planning_horizon", "optim_steps", "num_candidates", "top_k", "num_particles")}
-
-
-def cpu_name() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-        for line in out.splitlines():
-            if line.startswith("Model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
-def cpu_flags() -> str:
-    """The CPU flags that decide bf16 and the matmul kernels (avx2, avx512*, amx*)."""
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-    except OSError:
-        return "unknown"
-    for line in out.splitlines():
-        if line.startswith("Flags"):
-            flags = line.split(":", 1)[1].split()
-            keep = [f for f in flags if f.startswith(("avx2", "avx512", "amx"))]
-            return " ".join(keep) or "none of avx2/avx512/amx"
-    return "unknown"
 
 
 GEMM_OPS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::matmul",
@@ -306,7 +281,8 @@ def main() -> None:
         "",
         f"- command: `{' '.join([os.path.basename(sys.executable), *sys.argv])}`",
         f"- date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC",
-        f"- machine: {cpu_name()} (flags: {cpu_flags()}), {os.cpu_count()} logical CPUs, "
+        f"- machine: {cpu_model()} (flags: {describe_flags(('avx2', 'avx512', 'amx'))}), "
+        f"{os.cpu_count()} logical CPUs, "
         f"torch {torch.__version__}, {args.threads} torch threads",
         f"- load average before/after (1 min): {load_before[0]:.1f} / {load_after[0]:.1f} — "
         "the 2 cores were shared with other jobs, so wall times include their time slices; "

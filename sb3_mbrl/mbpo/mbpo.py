@@ -478,12 +478,15 @@ class MBPO(
             self.logger.record(f"train/{key}", value)
 
     def _sac_update(self) -> FusedSACUpdate | EagerSACUpdate:
-        """SAC's step: fused (``config.sac.fused_update``) where it applies, else SB3's."""
-        fused = self.config.sac.fused_update and FusedSACUpdate.unsupported(self) is None
-        cls = FusedSACUpdate if fused else EagerSACUpdate
-        update = self.__dict__.get("_sac_step")
-        if type(update) is not cls or update.model is not self:
-            update = self._sac_step = cls(self)
+        """SAC's step: fused (``config.sac.fused_update``) where it applies, else SB3's;
+        decided once per setting (``_sac_step`` is not saved: a loaded agent decides anew)."""
+        wanted = bool(self.config.sac.fused_update)
+        cached = self.__dict__.get("_sac_step")
+        if cached is not None and cached[0] == wanted and cached[1].model is self:
+            return cached[1]
+        fused = wanted and FusedSACUpdate.unsupported(self) is None
+        update = FusedSACUpdate(self) if fused else EagerSACUpdate(self)
+        self._sac_step = (wanted, update)
         return update
 
     def train_dynamics_model(self) -> Any:

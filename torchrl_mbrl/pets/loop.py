@@ -326,7 +326,8 @@ class PETS(PETSCheckpoint):
         # "auto" becomes the precision chosen for this device (config.json records it); a bf16
         # request on a device without native bf16 runs, with a warning that it is emulated
         chosen = cfg.planner.resolved_precision(self.device)
-        if chosen == "bf16" and not native_bf16(self.device):
+        asked = cfg.planner.bf16 or cfg.planner.precision == "bf16"  # auto: native by choice
+        if asked and not native_bf16(self.device):
             _LOG.warning(
                 "planning in bf16 on %s, which has no native bf16 matmuls (no avx512_bf16/amx "
                 "flag): emulated, far slower than fp32. Use precision='fp32' or 'auto'.",

@@ -8,6 +8,7 @@ from typing import Any, Literal
 import torch
 
 from torchrl_mbrl._common.config import Config, option
+from torchrl_mbrl._common.hardware import cpu_flags
 
 __all__ = ["PlannerConfig", "native_bf16"]
 
@@ -35,17 +36,7 @@ def native_bf16(device: torch.device | str = "cpu", cpuinfo: str | None = None) 
         return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
     if device.type != "cpu":
         return False
-    if cpuinfo is None:
-        try:
-            with open("/proc/cpuinfo") as f:
-                cpuinfo = f.read()
-        except OSError:
-            return False
-    flags = set()
-    for line in cpuinfo.splitlines():
-        key, _, value = line.partition(":")
-        if key.strip() == "flags":
-            flags.update(value.split())
+    flags = cpu_flags(cpuinfo)
     return any(flag in flags for flag in _CPU_BF16_FLAGS)
 
 
